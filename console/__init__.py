@@ -1,0 +1,1 @@
+"""console: the viser 3D operator console."""

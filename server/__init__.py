@@ -1,0 +1,1 @@
+"""server: the RADS control service (control-loop thread, hardware backends, web API, CLI)."""
