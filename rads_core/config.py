@@ -201,7 +201,12 @@ class UltrasoundConfig(_Section):
     frame_rate: float = param(25.0, 1.0, 1000.0, doc="frames per second [1/s]")
     delay: float = param(0.2, 0.0, 2.0, doc="exposure-to-memory latency [s]")
     slice_thickness: float = param(0.001, 1e-4, 0.01, doc="elevational slice thickness [m]")
-    depth: float = param(0.04, 0.005, 0.3, doc="imaging depth [m]")
+    depth: float = param(0.04, 0.005, 0.3, doc="imaging depth [m]; rows deeper than this are black")
+    smear_time: float = param(0.02, 0.0, 0.5, doc="effective exposure time of motion smear [s] (synthetic frames)")
+    fade_speed: float = param(0.02, 1e-4, 1.0, doc="tip speed at which the sheath echo is at half contrast [m/s]")
+    clutter_blobs: float = param(6.0, 0.0, 100.0, doc="mean number of bright clutter blobs per synthetic frame")
+    clutter_lines: float = param(3.0, 0.0, 100.0, doc="mean number of clutter line segments per synthetic frame")
+    gain_variation: float = param(0.15, 0.0, 0.5, doc="relative frame-to-frame gain/contrast variation (synthetic)")
 
 
 @dataclass(frozen=True)
@@ -218,6 +223,14 @@ class SegmentationConfig(_Section):
     min_coverage: float = param(0.5, 0.0, 1.0, doc="fraction of the transducer-facing half circle covered by inliers")
     window_radius: float = param(0.004, 0.0, 0.1, doc="search window half-size around the prediction [m] (0: full frame)")
     seed: int = param(0, 0, 2**31 - 1, doc="RANSAC random seed")
+    max_edge_points: int = param(1500, 10, 1_000_000, doc="edge points kept for RANSAC (seeded subsample above)")
+    sampling: str = param(
+        "local", choices=("local", "uniform"),
+        doc="triples: local (2nd/3rd point near the 1st) or uniform over all edges (paper)",
+    )
+    coverage_bins: int = param(12, 2, 360, doc="angular bins of the transducer-facing half circle")
+    min_inliers: int = param(12, 3, 100_000, doc="fewest inliers for a detection")
+    refine_iterations: int = param(3, 0, 50, doc="least-squares refit/re-collect rounds on the inliers")
 
     def _check(self) -> None:
         if self.canny_low > self.canny_high:
@@ -287,6 +300,10 @@ class EkfConfig(_Section):
     delay_frames: int = param(5, 0, 100, doc="measurement delay [frames]")
     gate_chi2: float = param(13.8, 0.1, 1e4, doc="Mahalanobis gate (chi-square, 2 dof)")
     history_frames: int = param(50, 1, 10000, doc="state history kept for delayed fusion [frames]")
+    bias_time_constant: float = param(2.0, 0.01, 1e4, doc="correlation time of the Gauss-Markov position bias [s]")
+    tip_process_std: float = param(5e-5, 0.0, 0.01, doc="tip random walk per step not explained by the increments [m]")
+    initial_tip_std: float = param(1e-3, 1e-7, 0.05, doc="initial tip uncertainty, mapped into the input [m]")
+    compensate_delay: bool = param(True, doc="fuse delayed measurements at their exposure step (false: treat as current)")
 
 
 @dataclass(frozen=True)
@@ -329,6 +346,8 @@ class PlantConfig(_Section):
     position_noise: float = param(0.1e-3, 0.0, 0.01, doc="measurement noise without images [m]")
     dropout_rate: float = param(0.02, 0.0, 1.0, doc="probability a frame gives no measurement")
     seed: int = param(0, 0, 2**31 - 1, doc="plant random seed")
+    substep: float = param(0.002, 1e-4, 0.02, doc="fixed physics integration step of the simulator [s]")
+    z_plane_offset: float = param(0.0, -0.05, 0.05, doc="true image-plane z minus the model's straight tip z (ell + l_t) [m]")
 
 
 @dataclass(frozen=True)
@@ -342,6 +361,8 @@ class HeartConfig(_Section):
     noise: float = param(0.0, 0.0, 0.01, doc="additive motion noise std [m]")
     phase: float = param(0.0, -10.0, 10.0, doc="phase offset of the true motion [rad]")
     beat_trigger: bool = param(False, doc="re-phase/re-scale the model on each ECG beat")
+    noise_time_constant: float = param(0.05, 1e-3, 10.0, doc="correlation time of the motion noise [s]")
+    tracker_beats: int = param(3, 1, 50, doc="beats averaged by the controller's period estimate")
 
 
 @dataclass(frozen=True)
@@ -381,6 +402,11 @@ class HardwareConfig(_Section):
     pulley_counts_per_rev: int = param(2048, 1, 10_000_000, doc="encoder counts per motor revolution")
     pulley_gear_ratio: float = param(22.0, 0.01, 10000.0, doc="motor turns per pulley turn")
     stage_counts_per_m: float = param(1e6, 1.0, 1e12, doc="stage encoder counts per metre")
+    echo: bool = param(True, doc="drives echo every character (RS-232, EO=1)")
+    retries: int = param(2, 0, 10, doc="extra attempts for idempotent reads after a communication error")
+    pulley_limit: float = param(1.0, 0.01, 20.0, doc="pulley software limit |psi| <= [rad] (checked before sending)")
+    pulley_speed: float = param(20.0, 0.01, 1000.0, doc="pulley profile speed SP [rad/s]")
+    pulley_accel: float = param(400.0, 0.1, 1e5, doc="pulley profile acceleration AC = DC [rad/s^2]")
     capture_device: str = param("0", doc="OpenCV capture device index or URL")
     crop: tuple[int, ...] = param((0, 0, 0, 0), 0, 100000, length=4, doc="x, y, w, h of the sector in the grab (0,0,0,0: whole)")
 
