@@ -18,6 +18,7 @@ Units: SI inside (m, s, rad/s); coefficient order ``(a0, a1, b1, a2, b2)``.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -119,7 +120,11 @@ class ValveModel:
     @classmethod
     def from_config(cls, cfg: ValveConfig) -> ValveModel:
         """Model of the ``[valve]`` section: ``omega = (omega_x + omega_y) / 2`` (section 2.3.3)."""
-        return cls(cfg.x_coefficients, cfg.y_coefficients, 0.5 * (cfg.omega_x + cfg.omega_y))
+        return cls(
+            np.asarray(cfg.x_coefficients, dtype=float),
+            np.asarray(cfg.y_coefficients, dtype=float),
+            0.5 * (cfg.omega_x + cfg.omega_y),
+        )
 
     def to_config(self) -> ValveConfig:
         """The ``[valve]`` section reproducing this model (``omega_x = omega_y = omega``)."""
@@ -279,7 +284,9 @@ def _scan(t: FloatArray, y: FloatArray, grid: FloatArray) -> FloatArray:
     return out
 
 
-def _residual_fun(t: FloatArray, y: FloatArray):  # type: ignore[no-untyped-def]
+def _residual_fun(
+    t: FloatArray, y: FloatArray
+) -> tuple[Callable[[FloatArray], FloatArray], Callable[[FloatArray], FloatArray]]:
     """Residuals and Jacobian for params ``[w, c_0 (5,), ..., c_{k-1} (5,)]``, ``y`` (n, k)."""
     k = y.shape[1]
 
