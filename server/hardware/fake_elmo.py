@@ -221,6 +221,8 @@ class FakeElmoDrive:
         self._mode: str | None = None
         self._mode_count: int | None = None
         self.slow_delay = 0.5
+        #: put the error code before the marker (``22?;``) as some firmware does
+        self.inline_error_code = False
         self._lock = threading.Lock()
         self._master, self._slave = pty.openpty()
         self.port = os.ttyname(self._slave)
@@ -348,7 +350,10 @@ class FakeElmoDrive:
             self._consume_mode()
         if mode == "silent":
             return
-        out = (reply + ";").encode("ascii") if ok else b"?;"
+        if ok:
+            out = (reply + ";").encode("ascii")
+        else:
+            out = f"{self._ec}?;".encode("ascii") if self.inline_error_code else b"?;"
         if mode == "partial":
             out = out[:-1] if len(out) > 1 else b""
         elif mode == "garbage":
