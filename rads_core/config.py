@@ -230,7 +230,16 @@ class SegmentationConfig(_Section):
     )
     coverage_bins: int = param(12, 2, 360, doc="angular bins of the transducer-facing half circle")
     min_inliers: int = param(12, 3, 100_000, doc="fewest inliers for a detection")
+    min_arc_fraction: float = param(
+        0.5, 0.0, 4.0, doc="fewest inliers for a detection, as a fraction of the half circumference pi*r"
+    )
     refine_iterations: int = param(3, 0, 50, doc="least-squares refit/re-collect rounds on the inliers")
+    min_depth: float = param(
+        0.004, 0.0, 0.3, doc="shallowest tip centre depth [m]: excludes the probe's near-field band"
+    )
+    max_normal_angle: float = param(
+        0.5, 0.0, 1.5708, doc="inlier: largest angle between the edge gradient and the circle normal [rad]"
+    )
 
     def _check(self) -> None:
         if self.canny_low > self.canny_high:
@@ -268,7 +277,8 @@ class MpcConfig(_Section):
     cost_start: int = param(1, 1, 100, doc="first step counted in the tracking cost N_m")
     control_horizon: int = param(10, 1, 100, doc="control horizon N_c (v = 0 after it)")
     input_weight: tuple[float, ...] = param(
-        (1e-2, 1e-7), 0.0, 1e3, length=2, doc="lambda diagonal, paper units (SI)"
+        (1e-2, 1e-7), 0.0, 1e3, length=2,
+        doc="lambda diagonal for the arc input [phi, kappa], eq. (27), paper values in SI (rad, 1/m)",
     )
     parametrisation: str = param(
         "curvature", choices=("curvature", "arc"),
@@ -278,7 +288,20 @@ class MpcConfig(_Section):
     slack_weight: float = param(1e6, 0.0, 1e12, doc="weight of position/region slack")
     eps_abs: float = param(1e-7, 1e-12, 1e-2, doc="OSQP absolute tolerance")
     eps_rel: float = param(1e-6, 1e-12, 1e-2, doc="OSQP relative tolerance")
-    max_iter: int = param(4000, 10, 1_000_000, doc="OSQP iteration limit")
+    max_iter: int = param(4000, 1, 1_000_000, doc="OSQP iteration limit")
+    input_weight_curvature: tuple[float, ...] = param(
+        (1e-7, 1e-7), 0.0, 1e3, length=2,
+        doc="lambda diagonal for the curvature vector [c_x, c_y] (SI, 1/m): the paper's kappa weight on both axes",
+    )
+    speed_constraint: str = param(
+        "exact", choices=("exact", "pseudo_inverse"),
+        doc="tip speed box: exact on J_R a (DESIGN.md 2) or the paper's pseudo-inverse box on a (eq. 41)",
+    )
+    max_regions: int = param(8, 0, 64, doc="forbidden regions the QP has room for (one half-plane each)")
+    region_margin: float = param(0.0, 0.0, 0.01, doc="extra clearance kept from forbidden regions [m]")
+    slack_weight_l2: float = param(1e3, 0.0, 1e12, doc="quadratic weight of the slack [1/m^2] (L1 weight: slack_weight [1/m])")
+    polish: bool = param(True, doc="OSQP solution polishing (active constraints to machine precision)")
+    time_limit: float = param(0.01, 0.0, 10.0, doc="OSQP time limit per solve [s] (0: none)")
 
     def _check(self) -> None:
         if self.cost_start > self.horizon:
@@ -372,6 +395,11 @@ class LoopConfig(_Section):
     SECTION = "loop"
     period: float = param(0.04, 1e-3, 1.0, doc="control period T_s [s]")
     search_window: bool = param(True, doc="segment in a window around the predicted tip")
+    pid_kp: float = param(2.5, 0.0, 100.0, doc="PID baseline proportional gain [1/s]")
+    pid_ki: float = param(0.5, 0.0, 1000.0, doc="PID baseline integral gain [1/s^2]")
+    pid_kd: float = param(0.0, 0.0, 10.0, doc="PID baseline derivative gain [1]")
+    region_margin: float = param(0.0, 0.0, 0.005, doc="forbidden regions inflated by this margin for the MPC and the clamp [m]")
+    stats_window: int = param(1000, 10, 100000, doc="cycles kept for the loop timing statistics")
 
 
 @dataclass(frozen=True)
@@ -387,6 +415,8 @@ class SupervisorConfig(_Section):
     position_error_tolerance: float = param(0.05, 1e-4, 10.0, doc="drive following error -> fault [rad or m]")
     qp_failures_hold: int = param(3, 1, 1000, doc="consecutive QP failures before hold")
     divergence_frames: int = param(5, 1, 1000, doc="consecutive gated innovations before hold")
+    clamp_speed_tolerance: float = param(0.05, 0.0, 1.0, doc="relative excess over the speed limit tolerated before the last-line clamp acts")
+    clamp_position_tolerance: float = param(2e-5, 0.0, 0.001, doc="excess over the box / into a region tolerated before the clamp acts [m]")
 
 
 @dataclass(frozen=True)
