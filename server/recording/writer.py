@@ -218,7 +218,7 @@ class RecorderStats:
     """Counters of a recorder (read at any time from any thread)."""
 
     queued: int
-    rows: int
+    rows: int  # cycle rows flushed to the file (on disk)
     frames: int
     events: int
     dropped_records: int
@@ -764,22 +764,24 @@ class SessionRecorder:
             if blob:
                 d[off0:] = np.frombuffer(blob, dtype=np.uint8)
         with self._lock:
-            self._rows = n0 + n
-            self._frames = m0 + len(images)
-            self._events = e0 + len(events)
-            self._bad_values += bad
-            self._flushes += 1
             counters = {
-                "rows": self._rows, "frames": self._frames, "events": self._events,
+                "rows": n0 + n, "frames": m0 + len(images), "events": e0 + len(events),
                 "dropped_records": self._dropped_records, "dropped_frames": self._dropped_frames,
-                "rejected_frames": self._rejected_frames, "bad_values": self._bad_values,
-                "flushes": self._flushes, "closed": int(closed),
+                "rejected_frames": self._rejected_frames, "bad_values": self._bad_values + bad,
+                "flushes": self._flushes + 1, "closed": int(closed),
             }
         st = f["status"]
         for name, value in counters.items():
             st[name][0] = value
         st["last_flush_unix"][0] = time.time()
         f.flush()
+        # publish only what is on disk now
+        with self._lock:
+            self._rows = n0 + n
+            self._frames = m0 + len(images)
+            self._events = e0 + len(events)
+            self._bad_values += bad
+            self._flushes += 1
 
     def _finish(self) -> None:
         try:
