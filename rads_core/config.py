@@ -235,7 +235,7 @@ class SegmentationConfig(_Section):
     )
     refine_iterations: int = param(3, 0, 50, doc="least-squares refit/re-collect rounds on the inliers")
     min_depth: float = param(
-        0.004, 0.0, 0.3, doc="shallowest tip centre depth [m]: excludes the probe's near-field band"
+        0.005, 0.0, 0.3, doc="shallowest tip centre depth [m]: excludes the probe's near-field band"
     )
     max_normal_angle: float = param(
         0.5, 0.0, 1.5708, doc="inlier: largest angle between the edge gradient and the circle normal [rad]"
@@ -327,6 +327,9 @@ class EkfConfig(_Section):
     tip_process_std: float = param(5e-5, 0.0, 0.01, doc="tip random walk per step not explained by the increments [m]")
     initial_tip_std: float = param(1e-3, 1e-7, 0.05, doc="initial tip uncertainty, mapped into the input [m]")
     compensate_delay: bool = param(True, doc="fuse delayed measurements at their exposure step (false: treat as current)")
+    estimate_gain: bool = param(True, doc="estimate the increment gain error G (u += (I + G) a): mismatch, crosstalk")
+    gain_std: float = param(2e-3, 0.0, 1.0, doc="random walk std of each gain-error entry per step")
+    initial_gain_std: float = param(0.05, 1e-6, 1.0, doc="initial std of each gain-error entry")
 
 
 @dataclass(frozen=True)
@@ -370,7 +373,7 @@ class PlantConfig(_Section):
     dropout_rate: float = param(0.02, 0.0, 1.0, doc="probability a frame gives no measurement")
     seed: int = param(0, 0, 2**31 - 1, doc="plant random seed")
     substep: float = param(0.002, 1e-4, 0.02, doc="fixed physics integration step of the simulator [s]")
-    z_plane_offset: float = param(0.0, -0.05, 0.05, doc="true image-plane z minus the model's straight tip z (ell + l_t) [m]")
+    z_plane_offset: float = param(0.0, -0.05, 0.05, doc="true image-plane z minus the true straight tip z (set-up calibration error) [m]")
 
 
 @dataclass(frozen=True)
@@ -398,7 +401,7 @@ class LoopConfig(_Section):
     pid_kp: float = param(2.5, 0.0, 100.0, doc="PID baseline proportional gain [1/s]")
     pid_ki: float = param(0.5, 0.0, 1000.0, doc="PID baseline integral gain [1/s^2]")
     pid_kd: float = param(0.0, 0.0, 10.0, doc="PID baseline derivative gain [1]")
-    region_margin: float = param(0.0, 0.0, 0.005, doc="forbidden regions inflated by this margin for the MPC and the clamp [m]")
+    region_margin: float = param(0.0, 0.0, 0.005, doc="forbidden regions inflated by this margin for the last-line clamp [m] (the MPC has mpc.region_margin)")
     stats_window: int = param(1000, 10, 100000, doc="cycles kept for the loop timing statistics")
 
 

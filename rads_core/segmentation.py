@@ -1,0 +1,561 @@
+"""Sheath-tip segmentation in 2D ultrasound: Gaussian blur, Canny, RANSAC circle (paper §2.2).
+
+Pipeline (paper Fig. 4 b-d, Algorithm 2):
+
+1. 2D Gaussian blur (``blur_sigma_px``) against speckle.
+2. Canny edge detection with hysteresis thresholds (``canny_low``, ``canny_high``).
+3. RANSAC circle, Algorithm 2, vectorised over all ``n = iterations`` hypotheses at once:
+
+   (I) hypothesis: three edge points -> algebraic circle through them (circumcentre);
+   (II) preliminary test ``suffice(m_c)``: finite, radius within
+   ``sheath_radius * (1 +- radius_tolerance)``, centre inside the image (or the search window);
+   cost ``C(m_c, x_c) = 1`` when ``| ||x_c - c|| - r | <= inlier_tolerance_px``, consensus
+   ``J_c = sum C`` counted chunk by chunk; the model is acceptable only if its inliers cover at
+   least ``min_coverage`` of ``coverage_bins`` angular bins of the half circle facing the
+   transducer (up, row 0) and ``J_c >= min_inliers``;
+   (III) evaluation: the acceptable model with the largest consensus is kept.
+
+4. Refinement: geometric least squares (Gauss-Newton on ``||x - c|| - r``) on the inliers,
+   re-collecting the inliers of the refined circle, ``refine_iterations`` rounds (sub-pixel).
+
+Triples are drawn either uniformly over all edge points (the paper) or, by default, "locally":
+the first point uniformly, the second and third uniformly among the edge points of the 2 x 2
+block of grid cells (cell side ``2 r_max``) nearest the first point. Both are seeded.
+
+With a predicted tip position the search runs in a window around it (blur and Canny only on
+that region of interest) and falls back to the full frame when nothing is found there.
+
+Coordinates are pixel ``(x, y) = (column, row)``, pixel centres at integers; the metric
+position uses :func:`rads_core.ultrasound.m_from_px` (base frame: x right, y toward the
+transducer, origin at the straight-sheath pixel).
+
+An ordinary bad frame (blank, saturated, too small, a float/16-bit/colour image) never
+raises: it is converted, or it gives ``Detection(found=False, reason=...)``. Only an array
+that cannot be an image (wrong number of dimensions or channels) raises ``ValueError``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .config import SegmentationConfig, UltrasoundConfig
+from .ultrasound import m_from_px
+
+__all__ = [
+    "Detection",
+    "REASONS",
+    "as_gray_u8",
+    "circle_from_triples",
+    "fit_circle",
+    "segment_tip",
+]
+
+#: Every reason a :class:`Detection` can give for "not found".
+REASONS = (
+    "blank frame",
+    "saturated frame",
+    "frame too small",
+    "no edges",
+    "radius out of band",
+    "no consensus",
+)
+
+_CHUNK_ELEMENTS = 1 << 17  # hypotheses x edge points evaluated per chunk
+
+
+@dataclass(frozen=True)
+class Detection:
+    """Result of :func:`segment_tip`.
+
+    Attributes
+    ----------
+    found : bool
+        Whether the tip was found.
+    x_px, y_px : float or None
+        Tip centre, column and row [px] (None when not found).
+    radius_px : float or None
+        Fitted radius [px].
+    x_m, y_m : float or None
+        Tip centre in the sheath base frame [m].
+    inliers : int
+        Consensus size of the refined circle (0 when not found).
+    confidence : float
+        Heuristic in [0, 1]: coverage of the transducer-facing half circle times the inlier
+        count relative to the half circumference (0 when not found).
+    timings : dict of str to float
+        Seconds per stage: ``blur``, ``edges``, ``ransac``, ``refine``, ``total``.
+    reason : str
+        Empty when found, else one of :data:`REASONS`.
+    window : bool
+        Whether the result came from the search window (False: full frame).
+    edge_points : int
+        Number of Canny edge points in the searched region.
+    """
+
+    found: bool
+    x_px: float | None = None
+    y_px: float | None = None
+    radius_px: float | None = None
+    x_m: float | None = None
+    y_m: float | None = None
+    inliers: int = 0
+    confidence: float = 0.0
+    timings: dict[str, float] = field(default_factory=dict)
+    reason: str = ""
+    window: bool = False
+    edge_points: int = 0
+
+
+def as_gray_u8(image: ArrayLike) -> NDArray[np.uint8]:
+    """Convert an image to 2D uint8 grayscale (the only form the pipeline uses).
+
+    Accepts ``(H, W)``, ``(H, W, 1)``, BGR ``(H, W, 3)`` or BGRA ``(H, W, 4)`` arrays of any
+    numeric dtype: uint8 as is; bool to 0/255; floats in [0, 1] scaled by 255, other floats
+    clipped to [0, 255] (NaN -> 0); wider integers scaled by 255/max when they exceed 255.
+
+    Raises
+    ------
+    ValueError
+        For an array that is not an image: wrong number of dimensions or channels, or a
+        non-numeric dtype. The message names the shape/dtype received.
+    """
+    arr = np.asarray(image)
+    if arr.ndim == 3 and arr.shape[2] == 1:
+        arr = arr[:, :, 0]
+    if arr.ndim not in (2, 3) or (arr.ndim == 3 and arr.shape[2] not in (3, 4)):
+        raise ValueError(
+            f"image: expected shape (H, W), (H, W, 1), (H, W, 3) or (H, W, 4), got {arr.shape}"
+        )
+    if arr.dtype == np.bool_:
+        arr = arr.astype(np.uint8) * 255
+    elif arr.dtype != np.uint8:
+        if not (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)):
+            raise ValueError(f"image: expected a numeric dtype, got {arr.dtype}")
+        f = np.nan_to_num(arr.astype(np.float32), nan=0.0, posinf=255.0, neginf=0.0)
+        if f.size:
+            hi = float(f.max())
+            if np.issubdtype(arr.dtype, np.floating) and hi <= 1.0:
+                f = f * 255.0
+            elif np.issubdtype(arr.dtype, np.integer) and hi > 255.0:
+                f = f * (255.0 / hi)
+        arr = np.clip(f, 0.0, 255.0).astype(np.uint8)
+    if arr.ndim == 3:
+        code = cv2.COLOR_BGR2GRAY if arr.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
+        arr = cv2.cvtColor(np.ascontiguousarray(arr), code)
+    return np.ascontiguousarray(arr)
+
+
+def circle_from_triples(
+    p1: NDArray[np.float64], p2: NDArray[np.float64], p3: NDArray[np.float64]
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Circles through point triples (the algebraic model ``f: H_3 -> m_c`` of Algorithm 2).
+
+    Parameters
+    ----------
+    p1, p2, p3 : ndarray, shape (n, 2)
+        Points ``(x, y)`` [px].
+
+    Returns
+    -------
+    cx, cy, r : ndarray, shape (n,)
+        Centre and radius [px]; NaN for (near-)collinear or repeated points.
+    """
+    x1, y1 = p1[:, 0], p1[:, 1]
+    a = p2[:, 0] - x1
+    b = p2[:, 1] - y1
+    c = p3[:, 0] - x1
+    d = p3[:, 1] - y1
+    e = a * (a + 2 * x1) + b * (b + 2 * y1)  # |p2|^2 - |p1|^2
+    f = c * (c + 2 * x1) + d * (d + 2 * y1)  # |p3|^2 - |p1|^2
+    g = 2.0 * (a * d - b * c)
+    ok = np.abs(g) > 1e-9
+    gs = np.where(ok, g, 1.0)
+    cx = np.where(ok, (d * e - b * f) / gs, np.nan)
+    cy = np.where(ok, (a * f - c * e) / gs, np.nan)
+    r = np.hypot(x1 - cx, y1 - cy)
+    return cx, cy, r
+
+
+def fit_circle(
+    pts: NDArray[np.float64], init: tuple[float, float, float] | None = None, iterations: int = 8
+) -> tuple[float, float, float]:
+    """Least-squares circle: algebraic (Kasa) start, then Gauss-Newton on geometric distance.
+
+    Minimises ``sum_i (||x_i - c|| - r)^2`` over ``(c, r)``.
+
+    Parameters
+    ----------
+    pts : ndarray, shape (m, 2)
+        Points [px], ``m >= 3``.
+    init : tuple, optional
+        Starting ``(cx, cy, r)``; the algebraic fit when None.
+    iterations : int
+        Gauss-Newton steps.
+
+    Returns
+    -------
+    cx, cy, r : float
+        NaN when the points are degenerate.
+    """
+    x, y = pts[:, 0], pts[:, 1]
+    mx, my = float(x.mean()), float(y.mean())
+    u, v = x - mx, y - my
+    if init is None:
+        a_mat = np.column_stack([u, v, np.ones_like(u)])
+        rhs = u * u + v * v
+        sol, *_ = np.linalg.lstsq(a_mat, rhs, rcond=None)
+        cu, cv = sol[0] / 2, sol[1] / 2
+        rr = math.sqrt(max(sol[2] + cu * cu + cv * cv, 0.0))
+    else:
+        cu, cv, rr = init[0] - mx, init[1] - my, init[2]
+    m = float(u.shape[0])
+    for _ in range(iterations):
+        du, dv = u - cu, v - cv
+        dist = np.maximum(np.sqrt(du * du + dv * dv), 1e-9)
+        ca, cb = du / dist, dv / dist  # Jacobian of the residual: -[ca, cb, 1]
+        res = dist - rr
+        sab = float(ca @ cb)
+        sa, sb = float(ca.sum()), float(cb.sum())
+        jtj = np.array([[float(ca @ ca), sab, sa], [sab, float(cb @ cb), sb], [sa, sb, m]])
+        rhs = np.array([float(ca @ res), float(cb @ res), float(res.sum())])
+        if abs(float(np.linalg.det(jtj))) < 1e-12:
+            break
+        step = np.linalg.solve(jtj, rhs)
+        cu, cv, rr = cu + step[0], cv + step[1], rr + step[2]
+        if float(np.abs(step).max()) < 1e-4:
+            break
+    if not (math.isfinite(cu) and math.isfinite(cv) and math.isfinite(rr)):
+        return math.nan, math.nan, math.nan
+    return float(cu + mx), float(cv + my), float(abs(rr))
+
+
+def _sample_local(
+    pts: NDArray[np.float64], n: int, cell: float, rng: np.random.Generator
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Triples: first point uniform, 2nd/3rd uniform in the nearest 2 x 2 block of cells."""
+    m = pts.shape[0]
+    gx = np.floor(pts[:, 0] / cell).astype(np.int64)
+    gy = np.floor(pts[:, 1] / cell).astype(np.int64)
+    gx -= gx.min()
+    gy -= gy.min()
+    ncols = int(gx.max()) + 1
+    nrows = int(gy.max()) + 1
+    key = gy * ncols + gx
+    order = np.argsort(key, kind="stable")
+    spts = pts[order]
+    skey = key[order]
+    cells = np.arange(nrows * ncols)
+    starts = np.searchsorted(skey, cells, side="left")
+    ends = np.searchsorted(skey, cells, side="right")
+    ia = rng.integers(0, m, size=n)
+    ax, ay = gx[order][ia], gy[order][ia]
+    fx = pts[order][ia, 0] / cell - np.floor(pts[order][ia, 0] / cell)
+    fy = pts[order][ia, 1] / cell - np.floor(pts[order][ia, 1] / cell)
+    c1 = ax - 1 + (fx >= 0.5)
+    r1 = ay - 1 + (fy >= 0.5)
+    lo_c = np.clip(c1, 0, ncols - 1)
+    hi_c = np.clip(c1 + 1, 0, ncols - 1)
+    seg_s = []
+    seg_n = []
+    for rr in (r1, r1 + 1):
+        valid = (rr >= 0) & (rr < nrows)
+        rc = np.clip(rr, 0, nrows - 1)
+        s = starts[rc * ncols + lo_c]
+        e = ends[rc * ncols + hi_c]
+        seg_s.append(s)
+        seg_n.append(np.where(valid, e - s, 0))
+    total = seg_n[0] + seg_n[1]  # >= 1: contains the first point
+    out = []
+    for _ in range(2):
+        u = np.floor(rng.random(n) * total).astype(np.int64)
+        idx = np.where(u < seg_n[0], seg_s[0] + u, seg_s[1] + u - seg_n[0])
+        out.append(spts[np.clip(idx, 0, m - 1)])
+    return spts[ia], out[0], out[1]
+
+
+def _ransac(
+    pts: NDArray[np.float64],
+    normals: NDArray[np.float32],
+    cfg: SegmentationConfig,
+    r_lo: float,
+    r_hi: float,
+    centre_box: tuple[float, float, float, float],
+    img_w: int,
+    rng: np.random.Generator,
+) -> tuple[str, tuple[float, float, float] | None, int, float]:
+    """Algorithm 2 over all hypotheses at once. Returns (reason, model, inliers, coverage)."""
+    n = cfg.iterations
+    m = pts.shape[0]
+    if cfg.sampling == "local" and m > 3:
+        p1, p2, p3 = _sample_local(pts, n, 2.0 * r_hi, rng)
+    else:
+        idx = rng.integers(0, m, size=(3, n))
+        p1, p2, p3 = pts[idx[0]], pts[idx[1]], pts[idx[2]]
+    cx, cy, r = circle_from_triples(p1, p2, p3)
+    x0, y0, x1, y1 = centre_box
+    with np.errstate(invalid="ignore"):
+        geom_ok = np.isfinite(r)
+        band_ok = geom_ok & (r >= r_lo) & (r <= r_hi)
+        ok = band_ok & (cx >= x0) & (cx <= x1) & (cy >= y0) & (cy <= y1)
+        # the transducer-facing half must lie inside the image
+        ok &= (cy - r >= -0.5) & (cx - r >= -0.5) & (cx + r <= img_w - 0.5)
+    if not ok.any():
+        return ("radius out of band" if not band_ok.any() else "no consensus"), None, 0, 0.0
+    cx, cy, r = cx[ok], cy[ok], r[ok]
+    px = pts[:, 0].astype(np.float32)
+    py = pts[:, 1].astype(np.float32)
+    tol = np.float32(cfg.inlier_tolerance_px)
+    bins = cfg.coverage_bins
+    cos_max = np.float32(math.cos(cfg.max_normal_angle))
+    c = cx.shape[0]
+    chunk = max(1, _CHUNK_ELEMENTS // max(m, 1))
+    best_j, best_k, best_cov = -1, -1, 0.0
+    for s in range(0, c, chunk):
+        e = min(c, s + chunk)
+        ccx = cx[s:e].astype(np.float32)[:, None]
+        ccy = cy[s:e].astype(np.float32)[:, None]
+        dxm = px[None, :] - ccx
+        dym = py[None, :] - ccy
+        dist = np.sqrt(dxm * dxm + dym * dym)
+        ccr = r[s:e].astype(np.float32)
+        dist -= ccr[:, None]
+        ci, ei = np.nonzero(np.abs(dist) <= tol)
+        ddx, ddy = dxm[ci, ei], dym[ci, ei]
+        # edge gradient along the circle normal; one sign per circle (all inliers on the
+        # outer wall edge, gradient toward the centre, or all on the inner edge)
+        dot = normals[ei, 0] * ddx + normals[ei, 1] * ddy
+        keep = np.abs(dot) >= cos_max * (dist[ci, ei] + ccr[ci])
+        ci, ddx, ddy = ci[keep], ddx[keep], ddy[keep]
+        sgn = (dot[keep] > 0).astype(np.int64)  # 1: gradient away from the centre
+        ncand = e - s
+        both = np.bincount(ci * 2 + sgn, minlength=2 * ncand).reshape(ncand, 2)
+        side = np.argmax(both, axis=1)
+        counts = both[np.arange(ncand), side]
+        sel = (ddy < 0) & (sgn == side[ci])  # the transducer-facing half, dominant sign
+        ci, ddx, ddy = ci[sel], ddx[sel], ddy[sel]
+        theta = np.arctan2(-ddy, ddx)  # (0, pi)
+        b = np.minimum((theta * (bins / math.pi)).astype(np.int64), bins - 1)
+        occ = np.bincount(ci * bins + b, minlength=ncand * bins).reshape(ncand, bins) > 0
+        cov = occ.sum(axis=1) / bins
+        need = np.maximum(cfg.min_inliers, cfg.min_arc_fraction * math.pi * ccr)
+        acceptable = (cov >= cfg.min_coverage) & (counts >= need)
+        if acceptable.any():
+            score = np.where(acceptable, counts, -1)
+            k = int(np.argmax(score))
+            if score[k] > best_j:
+                best_j, best_k, best_cov = int(score[k]), s + k, float(cov[k])
+    if best_k < 0:
+        return "no consensus", None, 0, 0.0
+    return "", (float(cx[best_k]), float(cy[best_k]), float(r[best_k])), best_j, best_cov
+
+
+def _edge_normals(
+    blurred: NDArray[np.uint8], xs: NDArray[np.int32], ys: NDArray[np.int32]
+) -> NDArray[np.float32]:
+    """Unit intensity-gradient directions at edge pixels (central differences), shape (m, 2)."""
+    hh, ww = blurred.shape
+    b = blurred.astype(np.int16)
+    xl, xr = np.clip(xs - 1, 0, ww - 1), np.clip(xs + 1, 0, ww - 1)
+    yu, yd = np.clip(ys - 1, 0, hh - 1), np.clip(ys + 1, 0, hh - 1)
+    gx = (b[ys, xr] - b[ys, xl]).astype(np.float32)
+    gy = (b[yd, xs] - b[yu, xs]).astype(np.float32)
+    norm = np.sqrt(gx * gx + gy * gy)
+    norm[norm == 0] = np.inf  # no direction: never an inlier
+    return np.column_stack([gx / norm, gy / norm]).astype(np.float32)
+
+
+def _inlier_mask(
+    pts: NDArray[np.float64],
+    normals: NDArray[np.float32],
+    cx: float,
+    cy: float,
+    r: float,
+    cfg: SegmentationConfig,
+) -> NDArray[np.bool_]:
+    """Cost C(m_c, x_c) of Algorithm 2 for one circle: near the circle and gradient normal."""
+    dx, dy = pts[:, 0] - cx, pts[:, 1] - cy
+    dist = np.hypot(dx, dy)
+    near = np.abs(dist - r) <= cfg.inlier_tolerance_px
+    dot = normals[:, 0] * dx + normals[:, 1] * dy
+    lim = math.cos(cfg.max_normal_angle) * dist
+    inward = near & (dot <= -lim)
+    outward = near & (dot >= lim)
+    return inward if int(inward.sum()) >= int(outward.sum()) else outward
+
+
+def _coverage(pts: NDArray[np.float64], cx: float, cy: float, bins: int) -> float:
+    dy = pts[:, 1] - cy
+    up = dy < 0
+    if not up.any():
+        return 0.0
+    theta = np.arctan2(-dy[up], pts[up, 0] - cx)
+    b = np.minimum((theta * (bins / math.pi)).astype(np.int64), bins - 1)
+    return float(np.unique(b).size) / bins
+
+
+def segment_tip(
+    image: ArrayLike,
+    seg_cfg: SegmentationConfig,
+    us_cfg: UltrasoundConfig,
+    sheath_radius: float,
+    *,
+    window_center_px: ArrayLike | None = None,
+    rng: np.random.Generator | None = None,
+    seed: int | None = None,
+) -> Detection:
+    """Find the sheath tip (circle centre) in one B-mode frame (paper §2.2, Algorithm 2).
+
+    Parameters
+    ----------
+    image : array_like, shape (H, W) or (H, W, C)
+        Frame, row 0 nearest the transducer; converted by :func:`as_gray_u8`.
+    seg_cfg : SegmentationConfig
+        Blur, Canny, RANSAC and window parameters.
+    us_cfg : UltrasoundConfig
+        Pixel spacing [m/px] and the straight-sheath pixel (for ``x_m``, ``y_m``).
+    sheath_radius : float
+        Sheath outer radius [m]; the radius band is ``sheath_radius * (1 +- radius_tolerance)``.
+    window_center_px : array_like, shape (2,), optional
+        Predicted tip ``(col, row)`` [px]: search there first (half-size
+        ``seg_cfg.window_radius``), then the full frame if not found.
+    rng : numpy.random.Generator, optional
+        RANSAC randomness; default a generator seeded with ``seed``.
+    seed : int, optional
+        Seed when ``rng`` is None; default ``seg_cfg.seed``. Same frame + seed -> same result.
+
+    Returns
+    -------
+    Detection
+        Never raises for an ordinary bad frame (see :data:`REASONS`).
+
+    Raises
+    ------
+    ValueError
+        When ``image`` is not an image array (see :func:`as_gray_u8`), or
+        ``window_center_px`` is not two finite numbers.
+    """
+    t_start = time.perf_counter()
+    gray = as_gray_u8(image)
+    if rng is None:
+        rng = np.random.default_rng(seg_cfg.seed if seed is None else seed)
+    timings = {"blur": 0.0, "edges": 0.0, "ransac": 0.0, "refine": 0.0}
+    r_nom = sheath_radius / us_cfg.pixel_spacing
+    r_lo = r_nom * (1.0 - seg_cfg.radius_tolerance)
+    r_hi = r_nom * (1.0 + seg_cfg.radius_tolerance)
+    h, w = gray.shape
+
+    def done(det: Detection) -> Detection:
+        timings["total"] = time.perf_counter() - t_start
+        return dataclasses.replace(det, timings=dict(timings))
+
+    if h < 2 * r_lo + 3 or w < 2 * r_lo + 3:
+        return done(Detection(False, reason="frame too small"))
+    lo_v, hi_v = (float(v) for v in cv2.minMaxLoc(gray)[:2])
+    if hi_v - lo_v < 8.0:
+        return done(Detection(False, reason="saturated frame" if lo_v >= 247 else "blank frame"))
+    if int(np.count_nonzero(gray >= 250)) > 0.9 * h * w:
+        return done(Detection(False, reason="saturated frame"))
+
+    attempts: list[tuple[int, int, int, int, tuple[float, float, float, float], bool]] = []
+    margin = int(math.ceil(3.0 * seg_cfg.blur_sigma_px)) + 2
+    if window_center_px is not None and seg_cfg.window_radius > 0:
+        wc = np.asarray(window_center_px, dtype=np.float64).reshape(-1)
+        if wc.shape != (2,) or not np.all(np.isfinite(wc)):
+            raise ValueError(f"window_center_px: expected two finite numbers, got {wc}")
+        half_w = seg_cfg.window_radius / us_cfg.pixel_spacing
+        ext = half_w + r_hi + seg_cfg.inlier_tolerance_px + 2
+        c0, c1 = int(max(0, math.floor(wc[0] - ext))), int(min(w, math.ceil(wc[0] + ext) + 1))
+        r0, r1 = int(max(0, math.floor(wc[1] - ext))), int(min(h, math.ceil(wc[1] + ext) + 1))
+        if c1 - c0 >= 2 * r_lo + 3 and r1 - r0 >= 2 * r_lo + 3:
+            box = (wc[0] - half_w, wc[1] - half_w, wc[0] + half_w, wc[1] + half_w)
+            attempts.append((r0, r1, c0, c1, box, True))
+    # tip centres lie below the near-field band and above the imaging depth
+    row_lo = seg_cfg.min_depth / us_cfg.pixel_spacing
+    row_hi = min(float(h - 1), us_cfg.depth / us_cfg.pixel_spacing)
+    attempts = [
+        (a, b_, c, d, (bx0, max(by0, row_lo), bx1, min(by1, row_hi)), win)
+        for a, b_, c, d, (bx0, by0, bx1, by1), win in attempts
+    ]
+    attempts.append((0, h, 0, w, (0.0, row_lo, float(w - 1), row_hi), False))
+    # edges farther than r_hi + tol from any allowed centre cannot be inliers: skip them
+    reach = r_hi + seg_cfg.inlier_tolerance_px + 1.0
+    top = max(0, int(math.floor(row_lo - reach)))
+    bottom = min(h, int(math.ceil(row_hi + reach)) + 1)
+    attempts = [
+        (max(a, top), min(b_, bottom), c, d, box, win)
+        for a, b_, c, d, box, win in attempts
+        if min(b_, bottom) - max(a, top) >= 2 * r_lo + 3
+    ]
+
+    last = Detection(False, reason="no edges")
+    for r0, r1, c0, c1, box, is_window in attempts:
+        # blur and edges on the region (with a margin so borders do not make edges)
+        br0, br1 = max(0, r0 - margin), min(h, r1 + margin)
+        bc0, bc1 = max(0, c0 - margin), min(w, c1 + margin)
+        t0 = time.perf_counter()
+        roi: NDArray[np.uint8] = gray[br0:br1, bc0:bc1]
+        if seg_cfg.blur_sigma_px > 0:
+            roi = np.asarray(cv2.GaussianBlur(roi, (0, 0), seg_cfg.blur_sigma_px), np.uint8)
+        t1 = time.perf_counter()
+        edges = cv2.Canny(roi, seg_cfg.canny_low, seg_cfg.canny_high, L2gradient=True)
+        edges = edges[r0 - br0 : r1 - br0, c0 - bc0 : c1 - bc0]
+        nz = cv2.findNonZero(edges)
+        t2 = time.perf_counter()
+        timings["blur"] += t1 - t0
+        timings["edges"] += t2 - t1
+        if nz is None or nz.shape[0] < max(3, seg_cfg.min_inliers):
+            last = Detection(False, reason="no edges", edge_points=0 if nz is None else int(nz.shape[0]))
+            continue
+        loc = np.asarray(nz, dtype=np.int32).reshape(-1, 2)
+        normals = _edge_normals(roi, loc[:, 0] + (c0 - bc0), loc[:, 1] + (r0 - br0))
+        all_pts = loc.astype(np.float64)
+        all_pts[:, 0] += c0
+        all_pts[:, 1] += r0
+        n_edges = all_pts.shape[0]
+        pts, pnorm = all_pts, normals
+        if n_edges > seg_cfg.max_edge_points:
+            sel = rng.choice(n_edges, seg_cfg.max_edge_points, replace=False)
+            pts, pnorm = all_pts[sel], normals[sel]
+        reason, model, _, cov = _ransac(pts, pnorm, seg_cfg, r_lo, r_hi, box, w, rng)
+        t3 = time.perf_counter()
+        timings["ransac"] += t3 - t2
+        if model is None:
+            last = Detection(False, reason=reason, edge_points=n_edges)
+            continue
+        # refinement on the inliers among all edge points of the region
+        cx, cy, r = model
+        for _ in range(seg_cfg.refine_iterations):
+            inl = all_pts[_inlier_mask(all_pts, normals, cx, cy, r, seg_cfg)]
+            if inl.shape[0] < 3:
+                break
+            ncx, ncy, nr = fit_circle(inl, (cx, cy, r), iterations=4)
+            if not math.isfinite(ncx):
+                break
+            cx, cy, r = ncx, ncy, nr
+        inl = all_pts[_inlier_mask(all_pts, normals, cx, cy, r, seg_cfg)]
+        cov = _coverage(inl, cx, cy, seg_cfg.coverage_bins)
+        timings["refine"] += time.perf_counter() - t3
+        if not (r_lo <= r <= r_hi):
+            last = Detection(False, reason="radius out of band", radius_px=r, edge_points=n_edges)
+            continue
+        need = max(seg_cfg.min_inliers, seg_cfg.min_arc_fraction * math.pi * r)
+        if inl.shape[0] < need or cov < seg_cfg.min_coverage:
+            last = Detection(False, reason="no consensus", edge_points=n_edges)
+            continue
+        xy = m_from_px(us_cfg, np.array([cx, cy]))
+        conf = float(np.clip(cov * min(1.0, inl.shape[0] / (math.pi * r)), 0.0, 1.0))
+        return done(
+            Detection(
+                True, x_px=cx, y_px=cy, radius_px=r, x_m=float(xy[0]), y_m=float(xy[1]),
+                inliers=int(inl.shape[0]), confidence=conf, reason="", window=is_window,
+                edge_points=n_edges,
+            )
+        )
+    return done(last)
