@@ -360,6 +360,11 @@ def _fig(w: float = 8.0, h: float = 4.5) -> Figure:
     return fig
 
 
+def _legend(ax: Any) -> None:
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="upper right", fontsize=8)
+
+
 def _tip(s: _Series) -> tuple[NDArray[np.float64] | None, str]:
     if s.true is not None:
         return s.true, "true tip"
@@ -387,7 +392,7 @@ def _plot_trajectory(s: _Series, path: Path) -> None:
     ax.set_xlabel("x [mm]")
     ax.set_ylabel("y [mm]")
     ax.set_title("Tip trajectory (cf. paper Fig. 9)")
-    ax.legend(loc="upper right", fontsize=8)
+    _legend(ax)
     for row, axis in enumerate("xy"):
         a = fig.add_subplot(gs[row, 1])
         a.plot(s.t, s.ref[:, row] * MM, "r-", lw=1.0, label="reference")
@@ -399,7 +404,7 @@ def _plot_trajectory(s: _Series, path: Path) -> None:
         if row == 1:
             a.set_xlabel("t [s]")
         else:
-            a.legend(loc="upper right", fontsize=8)
+            _legend(a)
     fig.savefig(path)
 
 
@@ -421,7 +426,7 @@ def _plot_error_time(s: _Series, path: Path) -> None:
     ax.set_xlabel("t [s]")
     ax.set_ylabel("error [mm]")
     ax.set_title("Tracking error over time")
-    ax.legend(loc="upper right", fontsize=8)
+    _legend(ax)
     fig.savefig(path)
 
 
@@ -450,7 +455,7 @@ def _plot_error_phase(s: _Series, cfg: RadsConfig, path: Path, bins: int = 24) -
     ax.set_xlabel("beat phase ω·t mod 2π [deg]  (ω = mean(ω_x, ω_y) of the valve model)")
     ax.set_ylabel("error [mm]")
     ax.set_title(f"Error per beat phase ({label if tip is not None else 'no tip'})")
-    ax.legend(loc="upper right", fontsize=8)
+    _legend(ax)
     fig.savefig(path)
 
 
@@ -468,7 +473,7 @@ def _plot_tip_speed(s: _Series, cfg: RadsConfig, path: Path) -> None:
     ax.set_xlabel("t [s]")
     ax.set_ylabel("tip speed [mm/s]")
     ax.set_title(f"Tip speed per axis ({label})")
-    ax.legend(loc="upper right", fontsize=8)
+    _legend(ax)
     fig.savefig(path)
 
 
@@ -484,7 +489,7 @@ def _plot_loop_timing(rec: Recording, s: _Series, path: Path) -> None:
     a1.set_xlabel("t [s]")
     a1.set_ylabel("time [ms]")
     a1.set_title("Loop timing")
-    a1.legend(loc="upper right", fontsize=8)
+    _legend(a1)
     a2 = fig.add_subplot(1, 2, 2)
     if rec.has("time_total_ms"):
         x = rec.field("time_total_ms").astype(float)
