@@ -14,7 +14,13 @@ from hypothesis.extra.numpy import arrays
 
 from rads_core.config import RadsConfig
 from server.recording import Recording, SessionRecorder
-from server.recording.report import PLOT_NAMES, compute_metrics, error_metrics, make_report, phase_of
+from server.recording.report import (
+    PLOT_NAMES,
+    compute_metrics,
+    error_metrics,
+    make_report,
+    phase_of,
+)
 
 T = 0.04
 R = 0.006  # circle radius [m]
