@@ -67,7 +67,7 @@ REASONS = (
     "no consensus",
 )
 
-_CHUNK_ELEMENTS = 1 << 17  # hypotheses x edge points evaluated per chunk
+_CHUNK_ELEMENTS = 1 << 16  # (hypothesis, edge point) pairs evaluated per chunk
 
 
 @dataclass(frozen=True)
@@ -236,48 +236,53 @@ def fit_circle(
     return float(cu + mx), float(cv + my), float(abs(rr))
 
 
-def _sample_local(
-    pts: NDArray[np.float64], n: int, cell: float, rng: np.random.Generator
-) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
-    """Triples: first point uniform, 2nd/3rd uniform in the nearest 2 x 2 block of cells."""
-    m = pts.shape[0]
-    gx = np.floor(pts[:, 0] / cell).astype(np.int64)
-    gy = np.floor(pts[:, 1] / cell).astype(np.int64)
-    gx -= gx.min()
-    gy -= gy.min()
-    ncols = int(gx.max()) + 1
-    nrows = int(gy.max()) + 1
-    key = gy * ncols + gx
-    order = np.argsort(key, kind="stable")
-    spts = pts[order]
-    skey = key[order]
-    cells = np.arange(nrows * ncols)
-    starts = np.searchsorted(skey, cells, side="left")
-    ends = np.searchsorted(skey, cells, side="right")
-    ia = rng.integers(0, m, size=n)
-    ax, ay = gx[order][ia], gy[order][ia]
-    fx = pts[order][ia, 0] / cell - np.floor(pts[order][ia, 0] / cell)
-    fy = pts[order][ia, 1] / cell - np.floor(pts[order][ia, 1] / cell)
-    c1 = ax - 1 + (fx >= 0.5)
-    r1 = ay - 1 + (fy >= 0.5)
-    lo_c = np.clip(c1, 0, ncols - 1)
-    hi_c = np.clip(c1 + 1, 0, ncols - 1)
-    seg_s = []
-    seg_n = []
-    for rr in (r1, r1 + 1):
-        valid = (rr >= 0) & (rr < nrows)
-        rc = np.clip(rr, 0, nrows - 1)
-        s = starts[rc * ncols + lo_c]
-        e = ends[rc * ncols + hi_c]
-        seg_s.append(s)
-        seg_n.append(np.where(valid, e - s, 0))
-    total = seg_n[0] + seg_n[1]  # >= 1: contains the first point
-    out = []
-    for _ in range(2):
-        u = np.floor(rng.random(n) * total).astype(np.int64)
-        idx = np.where(u < seg_n[0], seg_s[0] + u, seg_s[1] + u - seg_n[0])
-        out.append(spts[np.clip(idx, 0, m - 1)])
-    return spts[ia], out[0], out[1]
+class _Grid:
+    """Edge points bucketed in square cells of side ``cell`` (sorted by cell, row-major).
+
+    Any disc of diameter <= ``cell`` lies inside the 2 x 2 block of cells picked by the
+    quadrant of the cell that holds its centre; :meth:`segments` returns that block as two
+    contiguous index ranges (one per cell row) of the sorted points.
+    """
+
+    def __init__(self, pts: NDArray[np.float64], normals: NDArray[np.float32], cell: float) -> None:
+        self.cell = cell
+        gx = np.floor(pts[:, 0] / cell).astype(np.int64)
+        gy = np.floor(pts[:, 1] / cell).astype(np.int64)
+        self.gx0, self.gy0 = int(gx.min()), int(gy.min())
+        gx -= self.gx0
+        gy -= self.gy0
+        self.ncols = int(gx.max()) + 1
+        self.nrows = int(gy.max()) + 1
+        key = gy * self.ncols + gx
+        order = np.argsort(key, kind="stable")
+        self.pts = pts[order]
+        self.normals = normals[order]
+        skey = key[order]
+        cells = np.arange(self.nrows * self.ncols)
+        self.starts = np.searchsorted(skey, cells, side="left")
+        self.ends = np.searchsorted(skey, cells, side="right")
+
+    def segments(
+        self, x: NDArray[np.float64], y: NDArray[np.float64]
+    ) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.int64], NDArray[np.int64]]:
+        """``(start0, count0, start1, count1)`` of the 2 x 2 block around each ``(x, y)``."""
+        fx = x / self.cell
+        fy = y / self.cell
+        cx = np.floor(fx)
+        cy = np.floor(fy)
+        c1 = cx.astype(np.int64) - self.gx0 - 1 + (fx - cx >= 0.5)
+        r1 = cy.astype(np.int64) - self.gy0 - 1 + (fy - cy >= 0.5)
+        lo_c = np.clip(c1, 0, self.ncols - 1)
+        hi_c = np.clip(c1 + 1, 0, self.ncols - 1)
+        col_ok = (c1 + 1 >= 0) & (c1 < self.ncols)
+        out = []
+        for rr in (r1, r1 + 1):
+            valid = (rr >= 0) & (rr < self.nrows) & col_ok
+            rc = np.clip(rr, 0, self.nrows - 1) * self.ncols
+            st = self.starts[rc + lo_c]
+            out.append(st)
+            out.append(np.where(valid, self.ends[rc + hi_c] - st, 0))
+        return out[0], out[1], out[2], out[3]
 
 
 def _ransac(
@@ -293,48 +298,74 @@ def _ransac(
     """Algorithm 2 over all hypotheses at once. Returns (reason, model, inliers, coverage)."""
     n = cfg.iterations
     m = pts.shape[0]
-    if cfg.sampling == "local" and m > 3:
-        p1, p2, p3 = _sample_local(pts, n, 2.0 * r_hi, rng)
+    tol = cfg.inlier_tolerance_px
+    grid = _Grid(pts, normals, 2.0 * (r_hi + tol + 1.0))
+    spts = grid.pts
+    # (I) hypotheses: n triples at once
+    ia = rng.integers(0, m, size=n)
+    p1 = spts[ia]
+    if cfg.sampling == "local":
+        s0, n0, s1, n1 = grid.segments(p1[:, 0], p1[:, 1])
+        total = np.maximum(n0 + n1, 1)
+        draws = []
+        for _ in range(2):
+            u = np.floor(rng.random(n) * total).astype(np.int64)
+            draws.append(spts[np.clip(np.where(u < n0, s0 + u, s1 + u - n0), 0, m - 1)])
+        p2, p3 = draws
     else:
-        idx = rng.integers(0, m, size=(3, n))
-        p1, p2, p3 = pts[idx[0]], pts[idx[1]], pts[idx[2]]
+        idx = rng.integers(0, m, size=(2, n))
+        p2, p3 = spts[idx[0]], spts[idx[1]]
     cx, cy, r = circle_from_triples(p1, p2, p3)
+    # (II) preliminary test
     x0, y0, x1, y1 = centre_box
     with np.errstate(invalid="ignore"):
-        geom_ok = np.isfinite(r)
-        band_ok = geom_ok & (r >= r_lo) & (r <= r_hi)
+        band_ok = np.isfinite(r) & (r >= r_lo) & (r <= r_hi)
         ok = band_ok & (cx >= x0) & (cx <= x1) & (cy >= y0) & (cy <= y1)
         # the transducer-facing half must lie inside the image
         ok &= (cy - r >= -0.5) & (cx - r >= -0.5) & (cx + r <= img_w - 0.5)
     if not ok.any():
         return ("radius out of band" if not band_ok.any() else "no consensus"), None, 0, 0.0
     cx, cy, r = cx[ok], cy[ok], r[ok]
-    px = pts[:, 0].astype(np.float32)
-    py = pts[:, 1].astype(np.float32)
-    tol = np.float32(cfg.inlier_tolerance_px)
+    # cost C(m_c, x_c) only against the points of the block that can hold the circle
+    g0, k0, g1, k1 = grid.segments(cx, cy)
+    spx = spts[:, 0].astype(np.float32)
+    spy = spts[:, 1].astype(np.float32)
+    snorm = grid.normals
+    tol32 = np.float32(tol)
     bins = cfg.coverage_bins
     cos_max = np.float32(math.cos(cfg.max_normal_angle))
     c = cx.shape[0]
-    chunk = max(1, _CHUNK_ELEMENTS // max(m, 1))
+    kk = k0 + k1
+    # ragged (candidate, point) pairs, in chunks of about _CHUNK_ELEMENTS pairs
+    csum = np.cumsum(kk)
+    cuts = np.searchsorted(
+        csum, np.arange(1, int(csum[-1]) // _CHUNK_ELEMENTS + 1) * _CHUNK_ELEMENTS, side="right"
+    )
+    bounds = np.unique(np.concatenate([[0], cuts, [c]]))
     best_j, best_k, best_cov = -1, -1, 0.0
-    for s in range(0, c, chunk):
-        e = min(c, s + chunk)
-        ccx = cx[s:e].astype(np.float32)[:, None]
-        ccy = cy[s:e].astype(np.float32)[:, None]
-        dxm = px[None, :] - ccx
-        dym = py[None, :] - ccy
+    for s_, e_ in zip(bounds[:-1], bounds[1:], strict=True):
+        s, e = int(s_), int(e_)
+        ncand = e - s
+        kc = kk[s:e]
+        total = int(kc.sum())
+        if total == 0:
+            continue
+        cand = np.repeat(np.arange(ncand), kc)
+        j = np.arange(total) - np.repeat(np.cumsum(kc) - kc, kc)
+        k0c = k0[s:e][cand]
+        pidx = np.where(j < k0c, g0[s:e][cand] + j, g1[s:e][cand] + j - k0c)
+        dxm = spx[pidx] - cx[s:e].astype(np.float32)[cand]
+        dym = spy[pidx] - cy[s:e].astype(np.float32)[cand]
         dist = np.sqrt(dxm * dxm + dym * dym)
         ccr = r[s:e].astype(np.float32)
-        dist -= ccr[:, None]
-        ci, ei = np.nonzero(np.abs(dist) <= tol)
-        ddx, ddy = dxm[ci, ei], dym[ci, ei]
+        near = np.abs(dist - ccr[cand]) <= tol32
+        ci, ddx, ddy, pidx, dist = cand[near], dxm[near], dym[near], pidx[near], dist[near]
         # edge gradient along the circle normal; one sign per circle (all inliers on the
         # outer wall edge, gradient toward the centre, or all on the inner edge)
-        dot = normals[ei, 0] * ddx + normals[ei, 1] * ddy
-        keep = np.abs(dot) >= cos_max * (dist[ci, ei] + ccr[ci])
+        dot = snorm[pidx, 0] * ddx + snorm[pidx, 1] * ddy
+        keep = np.abs(dot) >= cos_max * dist
         ci, ddx, ddy = ci[keep], ddx[keep], ddy[keep]
         sgn = (dot[keep] > 0).astype(np.int64)  # 1: gradient away from the centre
-        ncand = e - s
         both = np.bincount(ci * 2 + sgn, minlength=2 * ncand).reshape(ncand, 2)
         side = np.argmax(both, axis=1)
         counts = both[np.arange(ncand), side]
@@ -345,6 +376,7 @@ def _ransac(
         occ = np.bincount(ci * bins + b, minlength=ncand * bins).reshape(ncand, bins) > 0
         cov = occ.sum(axis=1) / bins
         need = np.maximum(cfg.min_inliers, cfg.min_arc_fraction * math.pi * ccr)
+        # (III) evaluation: largest consensus among the acceptable models
         acceptable = (cov >= cfg.min_coverage) & (counts >= need)
         if acceptable.any():
             score = np.where(acceptable, counts, -1)
