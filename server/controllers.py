@@ -151,7 +151,7 @@ class MpcController:
                              inp.regions)
         return ControlOutput(
             a=np.asarray(res.a, dtype=float), u_next=np.asarray(res.u_next, dtype=float),
-            ok=bool(res.ok), status=str(res.status),
+            ok=bool(res.ok), status=str(getattr(res.status, "value", res.status)),
             predicted=None if res.predicted is None else np.asarray(res.predicted, dtype=float),
             slack_max=float(res.slack_max), solve_time=float(res.solve_time),
         )

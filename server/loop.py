@@ -379,6 +379,7 @@ class ControlService:
         self._queue: collections.deque[Any] = collections.deque()
         self._cmd_lock = threading.Lock()
         self._region_objs: list[Any] = []
+        self._clamp_regions: list[NDArray[np.float64]] = []
         self._region_key: Any = None
 
         # loop state
@@ -428,11 +429,7 @@ class ControlService:
         cfg = self.cfg
         self.ekf = DelayedEkf(cfg.ekf, self.geom, self.period, self.parametrisation)
         self.controller = make_controller(self.controller_name, cfg, self.geom, self.period)
-        h = cfg.hysteresis
-        self.backlash = [
-            BacklashCompensator(h.alpha_plus[i], h.alpha_minus[i], h.velocity_threshold)
-            for i in range(2)
-        ]
+        self.backlash = BacklashCompensator.from_config(cfg.hysteresis)
         self.valve_model = ValveModel.from_config(cfg.valve)
         self.beat_tracker = None
         if cfg.heart.beat_trigger and self.beats is not None:
@@ -623,8 +620,7 @@ class ControlService:
         self._est_hist.clear()
         self.controller.reset()
         self._a_prev = np.zeros(2)
-        for b in self.backlash:
-            b.reset()
+        self.backlash.reset()
 
     def _drain_commands(self, t: float) -> list[Transition]:
         with self._cmd_lock:
@@ -677,8 +673,9 @@ class ControlService:
         key = (id(s.regions), self.cfg.loop.region_margin)
         if key != self._region_key:
             m = self.cfg.loop.region_margin
-            self._region_objs = [ConvexRegion(inflate_polygon(np.asarray(v, float), m))
-                                 for v in s.regions.values()]
+            self._region_objs = [ConvexRegion(np.asarray(v, float)) for v in s.regions.values()]
+            self._clamp_regions = [inflate_polygon(np.asarray(r.vertices, float), m)
+                                   for r in self._region_objs]
             self._region_key = key
         return self._region_objs
 
@@ -729,15 +726,22 @@ class ControlService:
                 p_then = self._estimate_at(j_step)
                 if p_then is not None:
                     center = px_from_m(cfg.ultrasound, p_then[:2])
-            det = segment_tip(frame.image, cfg.segmentation, cfg.ultrasound,
-                              cfg.geometry.sheath_radius, window_center_px=center, rng=self._rng)
+            image = frame.image
+            if image.size == 0:
+                # position-only frames (simulator with plant.use_images = false)
+                pos = getattr(frame, "position_m", None)
+                det = None
+                if pos is not None:
+                    meas = np.asarray(pos, dtype=float).reshape(2)
+            else:
+                det = segment_tip(image, cfg.segmentation, cfg.ultrasound,
+                                  cfg.geometry.sheath_radius, window_center_px=center,
+                                  rng=self._rng)
+                if det.found and det.x_m is not None and det.y_m is not None:
+                    meas = np.array([det.x_m, det.y_m], dtype=float)
             self._last_det = det
             self._last_latency = t - frame.t_exposure
-            if det.found and det.x_m is not None and det.y_m is not None:
-                meas = np.array([det.x_m, det.y_m], dtype=float)
-                self._miss_streak = 0
-            else:
-                self._miss_streak += 1
+            self._miss_streak = 0 if meas is not None else self._miss_streak + 1
         timer.mark("segmentation")
 
         # --- EKF update
@@ -815,16 +819,14 @@ class ControlService:
                 f_cmd = np.asarray(input_to_tip(self.geom, self._u_cmd, self.parametrisation))
                 offset = est.p[:2] - f_cmd[:2]
                 res = self.clamp.apply(u_req, self._u_cmd, offset,
-                                       [np.asarray(r.vertices) for r in self._regions()],
+                                       self._clamp_regions,
                                        s.position_max, s.speed_max)
                 clamped = res.clamped
                 u_new = res.u
                 a_applied = u_new - self._u_cmd
                 timer.mark("clamp")
                 psi = np.asarray(input_to_pulleys(self.geom, u_new, self.parametrisation), float)
-                if cfg.hysteresis.enabled:
-                    psi = np.array([self.backlash[i].apply(float(psi[i]), period)
-                                    for i in range(2)], dtype=float).reshape(2)
+                psi = np.asarray(self.backlash.apply(psi, period), dtype=float)
                 # axial stage from the estimated p_z after this increment
                 from rads_core.kinematics import input_to_tip as _tip
 

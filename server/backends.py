@@ -1,0 +1,194 @@
+"""Backend builders: what the control loop drives (simulation or hardware).
+
+A backend bundles the three hardware protocols of :mod:`rads_core.hardware` (actuators,
+frame source, beat source) plus, in simulation, the ground truth. The control loop
+(:class:`server.loop.ControlService`) only sees the protocols, so the same loop runs on the
+simulator and on the real sheath.
+
+Builders
+--------
+``build_sim_backend(cfg, clock, seed)``
+    D's :class:`rads_core.sim.SimWorld` (physics, synthetic ultrasound, heart) on ``clock``.
+
+Hardware builders (fake-serial rig, real serial drives + frame grabber) go in the marked
+section at the end of this file.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from rads_core.config import RadsConfig
+from rads_core.hardware import Actuators, BeatSource, FrameSource
+
+from .clock import Clock
+
+__all__ = ["Backend", "build_sim_backend", "BUILDERS", "build_backend"]
+
+
+@dataclass
+class Backend:
+    """The devices a :class:`server.loop.ControlService` drives.
+
+    Attributes
+    ----------
+    name : str
+        ``"sim"``, ``"fake-serial"``, ``"serial"``, ...
+    actuators : Actuators
+    frames : FrameSource
+    beats : BeatSource or None
+    truth : callable or None
+        Ground truth (simulation only): ``truth() -> dict`` with ``tip`` (3,), ``valve`` (2,).
+    world : object or None
+        The simulator object itself (fault injection: ``world.inject(...)``), None on hardware.
+    closers : list of callables
+        Called by :meth:`close` in order (each guarded).
+    """
+
+    name: str
+    actuators: Actuators
+    frames: FrameSource
+    beats: BeatSource | None = None
+    truth: Callable[[], dict[str, Any]] | None = None
+    world: Any = None
+    closers: list[Callable[[], None]] = field(default_factory=list)
+
+    def close(self) -> None:
+        """Release everything (never raises)."""
+        for fn in self.closers:
+            try:
+                fn()
+            except Exception:  # noqa: BLE001 - closing must not raise
+                pass
+
+
+def build_sim_backend(cfg: RadsConfig, clock: Clock, seed: int | None = None) -> Backend:
+    """The simulator: one :class:`rads_core.sim.SimWorld` as actuators, frames and beats.
+
+    Parameters
+    ----------
+    cfg : RadsConfig
+        Full configuration (plant, heart, ultrasound, geometry, valve, limits).
+    clock : Clock
+        The loop's clock; the world integrates its physics lazily up to ``clock.now()``.
+    seed : int, optional
+        Seed of every random stream of the world (default ``cfg.plant.seed``).
+    """
+    from rads_core.sim import SimWorld
+
+    world = SimWorld(cfg, clock.now, seed)
+    return Backend(name="sim", actuators=world, frames=world, beats=world, truth=world.truth,
+                   world=world, closers=[world.close])
+
+
+BUILDERS: dict[str, Callable[..., Backend]] = {"sim": build_sim_backend}
+
+
+def build_backend(name: str, cfg: RadsConfig, clock: Clock, seed: int | None = None) -> Backend:
+    """Build the backend called ``name`` (see :data:`BUILDERS`)."""
+    try:
+        builder = BUILDERS[name]
+    except KeyError:
+        raise ValueError(f"backend: {name!r} is not one of {', '.join(BUILDERS)}") from None
+    return builder(cfg, clock, seed)
+
+
+# ======================================================================================
+# Hardware backends (engineer F): fake-serial rig and real serial drives + frame grabber.
+# Add ``build_fake_serial_backend(cfg, clock, seed=None) -> Backend`` and
+# ``build_serial_backend(cfg, clock, seed=None) -> Backend`` below and register them in
+# BUILDERS, e.g. ``BUILDERS["fake-serial"] = build_fake_serial_backend``.
+# ======================================================================================
+
+
+def build_fake_serial_backend(cfg: RadsConfig, clock: Clock, seed: int | None = None) -> Backend:
+    """The real Elmo driver against three fake drives on real pyserial ports (ptys), with the
+    simulated plant and ultrasound behind them (engineer F).
+
+    The loop drives :class:`server.hardware.backend.ElmoActuators` -- the same code as on the
+    sheath, SimplIQ ASCII over pseudo-terminals -- and each
+    :class:`server.hardware.fake_elmo.FakeElmoDrive` forwards its setpoints into one
+    :class:`rads_core.sim.SimWorld` (:class:`server.hardware.sim_rig.SimWorldJoints`), which
+    renders the frames from the tip the drives' positions imply. ``backend.world`` is that
+    shared world (``inject(...)``, ``truth()``) with ``world.fake_drives`` for protocol faults
+    (``misbehave("silent")``, ``hangup()``, ``inject_fault(...)``).
+
+    Parameters
+    ----------
+    cfg : RadsConfig
+        ``[hardware]`` (scales, timeout, echo, retries, pulley limit/profile), ``[limits]``
+        and everything :class:`~rads_core.sim.SimWorld` uses.
+    clock : Clock
+        The loop clock (simulated or real); the world integrates up to ``clock.now()``.
+    seed : int, optional
+        World seed (default ``cfg.plant.seed``).
+    """
+    from rads_core.sim import SimWorld
+    from server.hardware.backend import axis_specs, open_fake_rig
+    from server.hardware.sim_rig import SimWorldJoints
+
+    world = SimWorld(cfg, clock.now, seed)
+    joints = SimWorldJoints(world, [spec.scale for spec in axis_specs(cfg)])
+    try:
+        act, fakes = open_fake_rig(cfg, [joints.axis(i) for i in range(3)], now=clock.now)
+    except Exception:
+        world.close()
+        raise
+    joints.fake_drives = fakes
+    return Backend(
+        name="fake-serial", actuators=act, frames=joints, beats=joints, truth=joints.truth,
+        world=joints, closers=[act.close, *[f.close for f in fakes], joints.close],
+    )
+
+
+def build_serial_backend(cfg: RadsConfig, clock: Clock, seed: int | None = None) -> Backend:
+    """The real sheath: Elmo drives on ``[hardware] port_*`` and live frames (engineer F).
+
+    Frames come from ``[hardware] capture_device``: an OpenCV device index or URL through the
+    live capture of :mod:`server.capture` (cropped per ``[hardware] crop``), or
+    ``igtl://HOST:PORT`` for IMAGE messages of ``[igtl] image_device`` from a PLUS server
+    (:class:`server.igtl.IgtlFrameSource`). ``seed`` is ignored.
+
+    Raises
+    ------
+    server.hardware.backend.ActuatorFault
+        A serial port is missing or cannot be opened (names the axis and the port).
+    server.igtl.IgtlError, RuntimeError, ValueError
+        The frame device cannot be opened (the drives are closed again).
+    ValueError
+        ``clock`` is simulated (real drives need the real clock).
+    """
+    from server.hardware.backend import ElmoActuators
+
+    if getattr(clock, "simulated", False):
+        raise ValueError("serial backend: the real drives need the real clock (MonotonicClock), got a simulated clock")
+    act = ElmoActuators.from_config(cfg)
+    try:
+        frames = open_frame_device(cfg, clock)
+    except Exception:
+        act.close()
+        raise
+    return Backend(name="serial", actuators=act, frames=frames, closers=[act.close, frames.close])
+
+
+def open_frame_device(cfg: RadsConfig, clock: Clock) -> FrameSource:
+    """The live frame source named by ``[hardware] capture_device`` (see
+    :func:`build_serial_backend`)."""
+    device = cfg.hardware.capture_device
+    if device.startswith("igtl://"):
+        from server.igtl import IgtlFrameSource
+
+        hostport = device[len("igtl://"):]
+        host, _, port = hostport.rpartition(":")
+        if not host or not port.isdigit():
+            raise ValueError(f"hardware.capture_device: expected igtl://HOST:PORT, got {device!r}")
+        return IgtlFrameSource(host, int(port), device=cfg.igtl.image_device, clock=clock.now)
+    from server import capture  # engineer B's live OpenCV capture
+
+    return capture.open_capture(cfg, clock=clock.now)  # type: ignore[attr-defined]
+
+
+BUILDERS["fake-serial"] = build_fake_serial_backend
+BUILDERS["serial"] = build_serial_backend
