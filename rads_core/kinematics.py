@@ -186,17 +186,39 @@ class SheathGeometry:
 # kernels in q = theta**2 (sinc/verc of eqs. 8-9 and their q-derivatives)
 
 
-def _series(q: FloatArray, offset: int) -> tuple[FloatArray, FloatArray]:
-    """Sum ``sum_n (-1)^n q^n / (2n+offset)!`` and its q-derivative by Horner's rule."""
-    coef = [(-1.0) ** n / math.factorial(2 * n + offset) for n in range(_N_TERMS)]
+def _series_coefs(offset: int) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    coef = tuple((-1.0) ** n / math.factorial(2 * n + offset) for n in range(_N_TERMS))
+    return coef, tuple(n * coef[n] for n in range(1, _N_TERMS))
+
+
+_S_COEF, _DS_COEF = _series_coefs(1)  # sin(t)/t = sum (-q)^n / (2n+1)!
+_V_COEF, _DV_COEF = _series_coefs(2)  # (1-cos t)/t^2 = sum (-q)^n / (2n+2)!
+
+
+def _horner(coef: tuple[float, ...], q: FloatArray) -> FloatArray:
     val = np.full_like(q, coef[-1])
     for c in reversed(coef[:-1]):
         val = val * q + c
-    dcoef = [n * coef[n] for n in range(1, _N_TERMS)]
-    der = np.full_like(q, dcoef[-1])
-    for c in reversed(dcoef[:-1]):
-        der = der * q + c
-    return val, der
+    return val
+
+
+def _horner_f(coef: tuple[float, ...], q: float) -> float:
+    val = coef[-1]
+    for c in reversed(coef[:-1]):
+        val = val * q + c
+    return val
+
+
+def _kernels_scalar(q: float) -> tuple[float, float, float, float, float]:
+    """Scalar fast path of :func:`_kernels` (same formulas, Python floats)."""
+    if q < _Q_SERIES:
+        v = _horner_f(_V_COEF, q)
+        return _horner_f(_S_COEF, q), _horner_f(_DS_COEF, q), v, _horner_f(_DV_COEF, q), 1.0 - q * v
+    theta = math.sqrt(q)
+    s = math.sin(theta) / theta
+    c = math.cos(theta)
+    v = 2.0 * math.sin(0.5 * theta) ** 2 / q
+    return s, (c - s) / (2.0 * q), v, (0.5 * s - v) / q, c
 
 
 def _kernels(q: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
@@ -206,10 +228,12 @@ def _kernels(q: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatAr
     eq. 9), ``C = cos theta``; all even in theta, hence smooth functions of q.
     """
     q = np.asarray(q, dtype=float)
+    if q.ndim == 0:
+        return tuple(np.float64(v) for v in _kernels_scalar(float(q)))  # type: ignore[return-value]
     small = q < _Q_SERIES
     qs = np.where(small, q, 0.0)
-    s_ser, ds_ser = _series(qs, 1)
-    v_ser, dv_ser = _series(qs, 2)
+    s_ser, ds_ser = _horner(_S_COEF, qs), _horner(_DS_COEF, qs)
+    v_ser, dv_ser = _horner(_V_COEF, qs), _horner(_DV_COEF, qs)
     ql = np.where(small, 1.0, q)
     theta = np.sqrt(ql)
     s_cl = np.sin(theta) / theta
@@ -530,6 +554,8 @@ def arc_from_tip(
     r = np.minimum(r, r_max)
     phi = np.where(r > 0.0, np.arctan2(ya, xa), 0.0)
     ell, lt = geom.arc_length, geom.link_length
+    if r.ndim == 0:
+        return phi, np.float64(_solve_kappa_scalar(geom, float(r), tol, max_iter))  # type: ignore[return-value]
     lo = np.zeros_like(r)
     hi = np.full_like(r, k_max)
     k = np.clip(r / (0.5 * ell * ell + lt * ell), 0.0, k_max)
@@ -548,6 +574,28 @@ def arc_from_tip(
         k_new = np.where(bad, 0.5 * (lo + hi), k_new)
         k = np.where(np.abs(f) <= tol, k, k_new)
     return phi, k
+
+
+def _solve_kappa_scalar(geom: SheathGeometry, r: float, tol: float, max_iter: int) -> float:
+    """Scalar fast path of the safeguarded Newton solve in :func:`arc_from_tip`."""
+    ell, lt = geom.arc_length, geom.link_length
+    e2 = ell * ell
+    lo, hi = 0.0, geom.max_curvature
+    k = min(max(r / (0.5 * e2 + lt * ell), 0.0), hi)
+    for _ in range(max_iter):
+        s, ds, v, dv, _ = _kernels_scalar(k * k * e2)
+        g = e2 * v + lt * ell * s
+        f = k * g - r
+        if abs(f) <= tol:
+            break
+        if f < 0.0:
+            lo = k
+        else:
+            hi = k
+        drho = g + 2.0 * k * k * e2 * (e2 * dv + lt * ell * ds)
+        k_new = k - f / drho if drho > 0.0 else math.nan
+        k = k_new if lo < k_new < hi else 0.5 * (lo + hi)
+    return k
 
 
 def arc_from_tip_algorithm1(

@@ -345,3 +345,16 @@ def test_series_seam_is_seamless() -> None:
     slope = jacobian(GEOM, 0.0, k)[:, 1]
     np.testing.assert_allclose(p[1] - p[0], slope * (ks[1] - ks[0]), rtol=1e-5, atol=1e-17)
     np.testing.assert_allclose(j[1], j[0], rtol=1e-7, atol=1e-16)
+
+
+@settings(max_examples=200, deadline=None)
+@given(geometries, angles, st.floats(-1.2, 1.2))
+def test_scalar_fast_path_matches_vectorised(geom: SheathGeometry, phi: float, frac: float) -> None:
+    """Scalar inputs take a math-module fast path; it must agree with the array path."""
+    k = frac * geom.max_curvature
+    np.testing.assert_allclose(tip_position(geom, phi, k), tip_position(geom, [phi], [k])[0], rtol=1e-14, atol=1e-18)
+    np.testing.assert_allclose(jacobian(geom, phi, k), jacobian(geom, [phi], [k])[0], rtol=1e-13, atol=1e-18)
+    c = [k * math.cos(phi), k * math.sin(phi)]
+    np.testing.assert_allclose(
+        jacobian_curvature(geom, *c), jacobian_curvature(geom, [c[0]], [c[1]])[0], rtol=1e-13, atol=1e-18
+    )
