@@ -339,3 +339,57 @@ def test_replay_paced_on_a_given_clock(tmp_path: Path) -> None:
     assert int(src.latest().image[0, 0]) == 9 and src.exhausted
     with pytest.raises(ValueError, match="speed must be > 0"):
         ReplayFrameSource(_frames_file(tmp_path / "c"), speed=0.0)
+
+
+def test_recording_a_simulated_run_reads_back_the_snapshots(tmp_path: Path) -> None:
+    from server.backends import build_sim_backend
+    from server.clock import SimClock
+    from server.commands import SetTrajectory, SetValveCompensation, Start
+    from server.loop import ControlService
+
+    cfg = replace(RadsConfig(), plant={"seed": 3}, segmentation={"seed": 3},
+                  recording={"frame_every": 2})
+    clock = SimClock(0.0)
+    backend = build_sim_backend(cfg, clock, 3)
+    rec = SessionRecorder(tmp_path / "sim.h5", cfg, queue_size=1000)
+    svc = ControlService(cfg, backend.actuators, backend.frames, clock=clock,
+                         beats=backend.beats, truth=backend.truth, recorder=rec)
+    snaps = []
+    svc.add_listener(snaps.append)
+    for c in (SetValveCompensation(False), SetTrajectory("circle", radius=0.006, speed=0.002),
+              Start(source="test")):
+        assert svc.submit(c).accepted
+    try:
+        svc.run_steps(60)
+    finally:
+        svc.stop()
+        backend.close()
+    stats = rec.close()
+    assert stats.dropped_records == 0 and stats.bad_values == 0 and stats.error is None
+    with Recording(tmp_path / "sim.h5") as r:
+        assert r.n_cycles == len(snaps) == 60
+        assert r.field("cycle").tolist() == [s.cycle for s in snaps]
+        assert r.field("t").tolist() == [s.t for s in snaps]
+        assert list(r.field("mode")) == [s.mode for s in snaps]
+        assert "tracking" in set(r.field("mode"))
+        est = np.array([s.estimate for s in snaps])
+        np.testing.assert_array_equal(r.field("estimate_x"), est[:, 0])
+        np.testing.assert_array_equal(r.field("estimate_z"), est[:, 2])
+        meas = np.array([s.measured if s.measured is not None else (np.nan, np.nan) for s in snaps])
+        np.testing.assert_array_equal(r.field("measured_y"), meas[:, 1])
+        tip = np.array([s.truth["tip"] for s in snaps])
+        np.testing.assert_array_equal(r.field("true_x"), tip[:, 0])
+        cmd = np.array([s.command if s.command is not None else (np.nan,) * 3 for s in snaps])
+        np.testing.assert_array_equal(r.field("psi_x"), cmd[:, 0])
+        np.testing.assert_array_equal(r.field("stage_z"), cmd[:, 2])
+        np.testing.assert_array_equal(r.field("time_total_ms"),
+                                      [s.loop_stats.stage_ms["total"] for s in snaps])
+        # frames: every 2nd new frame, bit-identical to what the loop saw
+        seen = {}
+        for s in snaps:
+            if s.frame is not None:
+                seen.setdefault(s.frame.index, s.frame.image)
+        new_indices = sorted(seen)
+        assert r.frame_table("index").tolist() == new_indices[::2]
+        for i, idx in enumerate(r.frame_table("index")):
+            np.testing.assert_array_equal(r.frame(i), seen[int(idx)])

@@ -6,6 +6,9 @@ transient of ``skip`` seconds from the first tracking cycle:
 - ``eps_x``, ``eps_y``: mean absolute error per axis between tip and reference [mm];
   ``eps``: mean Euclidean distance [mm]; each with its standard deviation over the cycles
   (the paper's ± is over repetitions: combine several reports for that).
+- the target is the loop's reference ``r = r_AHV + r_d`` (eq. 25) on hardware; in
+  simulation (``true_valve_x/y`` recorded) it is ``r_d`` + the true valve motion while
+  compensation is on (the patient's valve may differ from the a-priori model);
 - against the **true** tip (simulation; columns ``true_x/y``), the **measured** tip
   (segmentation; one sample per new frame, compared with the reference interpolated at the
   frame's exposure time, because the measurement is delayed) and the **EKF estimate**.
@@ -95,6 +98,7 @@ class ReportMetrics:
     skipped_s: float
     evaluated_cycles: int
     heart_rate_bpm: float
+    target: str
     errors: dict[str, ErrorMetrics]
     errors_projected: dict[str, ErrorMetrics]
     max_intrusion_mm: float | None
@@ -152,6 +156,8 @@ class _Series:
     t: NDArray[np.float64]
     mode: NDArray[Any]
     ref: NDArray[np.float64]
+    target: NDArray[np.float64]
+    target_name: str
     true: NDArray[np.float64] | None
     est: NDArray[np.float64] | None
     meas: NDArray[np.float64] | None
@@ -178,6 +184,14 @@ def _series(rec: Recording, cfg: RadsConfig, skip: float, modes: Sequence[str]) 
     ref = _xy(rec, "reference")
     if ref is None:
         ref = np.full((n, 2), np.nan)
+    # what the tip should follow: in simulation desired + true valve motion (when
+    # compensation is on), else the loop's reference r = r_AHV(model) + r_d
+    target, target_name = ref, "reference"
+    true_valve, desired = _xy(rec, "true_valve"), _xy(rec, "desired")
+    if true_valve is not None and desired is not None and _xy(rec, "true") is not None:
+        on = rec.field("valve_enabled").astype(bool) if "valve_enabled" in rec.names else np.ones(n, bool)
+        target = desired + np.where(on[:, None], true_valve, 0.0)
+        target_name = "desired + true valve"
     tracking = np.isin(mode, list(modes)) if modes else np.ones(n, bool)
     t_eval0 = float(t[tracking][0] + skip) if tracking.any() else math.inf
     eval_mask = tracking & (t >= t_eval0) & np.isfinite(t)
@@ -196,10 +210,11 @@ def _series(rec: Recording, cfg: RadsConfig, skip: float, modes: Sequence[str]) 
         meas_rows = np.flatnonzero(new & found & eval_mask)
         te = rec.field("frame_t_exposure").astype(float) if "frame_t_exposure" in rec.names else t
         meas_t = np.where(np.isfinite(te[meas_rows]), te[meas_rows], t[meas_rows])
-        okr = np.isfinite(ref).all(axis=1) & np.isfinite(t)
+        okr = np.isfinite(target).all(axis=1) & np.isfinite(t)
         if okr.sum() >= 2:
             meas_ref = np.stack(
-                [np.interp(meas_t, t[okr], ref[okr, 0]), np.interp(meas_t, t[okr], ref[okr, 1])],
+                [np.interp(meas_t, t[okr], target[okr, 0]),
+                 np.interp(meas_t, t[okr], target[okr, 1])],
                 axis=1,
             )
         else:
@@ -211,7 +226,7 @@ def _series(rec: Recording, cfg: RadsConfig, skip: float, modes: Sequence[str]) 
                 (ev.t, [np.asarray(v, dtype=float).reshape(-1, 2) for v in ev.data.values()])
             )
     return _Series(
-        t=t, mode=mode, ref=ref, true=_xy(rec, "true"), est=_xy(rec, "estimate"), meas=meas,
+        t=t, mode=mode, ref=ref, target=target, target_name=target_name, true=_xy(rec, "true"), est=_xy(rec, "estimate"), meas=meas,
         meas_t=meas_t, meas_ref=meas_ref, meas_rows=meas_rows, eval_mask=eval_mask,
         t_eval0=t_eval0, regions=rec.regions(), region_times=region_times,
         position_max=cfg.limits.position_max,
@@ -283,13 +298,13 @@ def compute_metrics(
     projected: dict[str, ErrorMetrics] = {}
     notes: list[str] = []
     need_projection = bool(s.region_times) or bool(
-        (np.abs(s.ref[m]) > s.position_max + 1e-12).any()
+        (np.abs(s.target[m]) > s.position_max + 1e-12).any()
     )
     intrusion: float | None = None
     for name, tip, ref, tt in (
-        ("true", s.true[m] if s.true is not None else None, s.ref[m], s.t[m]),
+        ("true", s.true[m] if s.true is not None else None, s.target[m], s.t[m]),
         ("measured", s.meas[s.meas_rows] if s.meas is not None else None, s.meas_ref, s.meas_t),
-        ("estimate", s.est[m] if s.est is not None else None, s.ref[m], s.t[m]),
+        ("estimate", s.est[m] if s.est is not None else None, s.target[m], s.t[m]),
     ):
         if tip is None or tip.shape[0] == 0:
             continue
@@ -338,7 +353,7 @@ def compute_metrics(
         duration_s=rec.duration, cycles=rec.n_cycles, frames=rec.n_frames,
         tracking_cycles=int(np.isin(s.mode, list(modes)).sum()) if modes else rec.n_cycles,
         skipped_s=float(skip), evaluated_cycles=int(m.sum()),
-        heart_rate_bpm=omega * 60.0 / (2.0 * math.pi), errors=errors,
+        heart_rate_bpm=omega * 60.0 / (2.0 * math.pi), target=s.target_name, errors=errors,
         errors_projected=projected, max_intrusion_mm=intrusion,
         detection_rate=detection_rate, tip_speed_max_mm_s=speed_max,
         speed_limit_mm_s=cfg.limits.speed_max * MM, loop_period_ms=_pct(dt),
@@ -413,7 +428,7 @@ def _plot_error_time(s: _Series, path: Path) -> None:
     ax = fig.add_subplot(1, 1, 1)
     tip, label = _tip(s)
     if tip is not None:
-        e = (tip - s.ref) * MM
+        e = (tip - s.target) * MM
         ax.plot(s.t, np.hypot(e[:, 0], e[:, 1]), "k-", lw=0.9, label=f"|e| ({label})")
         ax.plot(s.t, e[:, 0], lw=0.7, label="e_x")
         ax.plot(s.t, e[:, 1], lw=0.7, label="e_y")
@@ -436,7 +451,7 @@ def _plot_error_phase(s: _Series, cfg: RadsConfig, path: Path, bins: int = 24) -
     tip, label = _tip(s)
     m = s.eval_mask
     if tip is not None and m.any():
-        e = (tip[m] - s.ref[m]) * MM
+        e = (tip[m] - s.target[m]) * MM
         ph = phase_of(s.t[m], cfg)
         idx = np.minimum((ph / (2 * math.pi) * bins).astype(int), bins - 1)
         centers = (np.arange(bins) + 0.5) / bins * 360.0
@@ -544,6 +559,7 @@ def _html(metrics: ReportMetrics, plots: dict[str, Path], config_toml: str) -> s
         ("tracking cycles", mt.tracking_cycles),
         ("evaluated", f"{mt.evaluated_cycles} cycles after skipping {mt.skipped_s:g} s"),
         ("valve model rate [BPM]", _fmt(mt.heart_rate_bpm, 1)),
+        ("errors against", mt.target),
         ("detection rate", _fmt(mt.detection_rate)),
         ("max tip speed x, y [mm/s]",
          "–" if mt.tip_speed_max_mm_s is None else

@@ -134,6 +134,8 @@ CYCLE_FIELDS: tuple[FieldSpec, ...] = (
     FieldSpec("true_x", "f8", "m", "true tip x (simulation only; NaN on hardware)", _NAN),
     FieldSpec("true_y", "f8", "m", "true tip y (simulation only; NaN on hardware)", _NAN),
     FieldSpec("true_z", "f8", "m", "true tip z (simulation only; NaN on hardware)", _NAN),
+    FieldSpec("true_valve_x", "f8", "m", "true valve position x (simulation only)", _NAN),
+    FieldSpec("true_valve_y", "f8", "m", "true valve position y (simulation only)", _NAN),
     FieldSpec("reference_x", "f8", "m", "reference r = valve motion + desired offset, x", _NAN),
     FieldSpec("reference_y", "f8", "m", "reference r = valve motion + desired offset, y", _NAN),
     FieldSpec("desired_x", "f8", "m", "clinician's desired offset r_d, x", _NAN),
@@ -239,6 +241,14 @@ def _vertices_list(regions: Any) -> dict[str, list[list[float]]]:
     return out
 
 
+def _regions_key(regions: Any) -> tuple[tuple[str, bytes], ...]:
+    items = []
+    for key, value in dict(regions).items():
+        verts = getattr(value, "vertices", value)
+        items.append((str(key), np.asarray(verts, dtype=float).tobytes()))
+    return tuple(sorted(items))
+
+
 def _pair(value: Any) -> tuple[float, float] | None:
     if value is None:
         return None
@@ -257,12 +267,14 @@ def _get(obj: Any, name: str, default: Any = None) -> Any:
 def record_from_snapshot(snapshot: Any) -> tuple[dict[str, Any], Any]:
     """Map a control-loop ``Snapshot`` (server/loop.py) to ``(fields, frame)`` for ``record``.
 
-    Reads the attributes documented in CONTRACTS.md (``t``, ``cycle``, ``mode``,
-    ``measured`` (x, y) or None, ``estimate`` (x, y, z), ``reference``, ``desired``,
-    ``valve_enabled``, ``loop_stats`` (per-stage ms), ``faults``, ``frame``, ``detection``,
-    ``truth``) and, when present, ``valve`` (x, y), ``command`` / ``q``
-    ``[psi_x, psi_y, z_stage]``, ``slack``, ``clamped``. Missing attributes are left out
-    (the recorder stores the fill value).
+    Reads :class:`server.loop.Snapshot`'s ``t``, ``cycle``, ``mode``, ``measured`` (x, y) or
+    None (no new frame / not found), ``measured_t``, ``estimate`` (x, y, z), ``reference``,
+    ``desired``, ``valve`` (x, y) or None, ``valve_enabled``, ``command``
+    ``(psi_x, psi_y, z_stage)`` or None, ``slack``, ``clamped``, ``loop_stats.stage_ms``
+    (per-stage ms), ``faults`` (tuple of str), ``frame``, ``detection`` (inliers,
+    confidence) and ``truth`` (``tip`` (3,), ``valve`` (2,); simulation only). A mapping
+    with the same keys works too. Missing attributes are left out (the recorder stores the
+    fill value).
 
     Returns
     -------
@@ -314,6 +326,9 @@ def record_from_snapshot(snapshot: Any) -> tuple[dict[str, Any], Any]:
             tp = np.asarray(tip, dtype=float).ravel()
             for i, axis in enumerate("xyz"[: tp.size]):
                 f[f"true_{axis}"] = float(tp[i])
+        tv = _pair(_get(truth, "valve"))
+        if tv is not None:
+            f["true_valve_x"], f["true_valve_y"] = tv
     stats = _get(snapshot, "loop_stats")
     stage = _get(stats, "stage_ms") if stats is not None else None
     if stage is None and stats is not None:
@@ -336,6 +351,9 @@ def record_from_snapshot(snapshot: Any) -> tuple[dict[str, Any], Any]:
     if frame is not None and hasattr(frame, "index"):
         f["frame_index"] = int(frame.index)
         f["frame_t_exposure"] = float(frame.t_exposure)
+    mt = _get(snapshot, "measured_t")
+    if mt is not None:
+        f["frame_t_exposure"] = float(mt)
     return f, frame
 
 
@@ -426,7 +444,9 @@ class SessionRecorder:
         self._last_frame_index: int | None = None
         self._frame_shape: tuple[int, int] | None = None
         self._last_regions: Any = None
+        self._last_regions_key: Any = None
         self._last_limits: Any = None
+        self._last_limits_data: Any = None
         self._file = self._create(metadata or {})
         self._thread = threading.Thread(
             target=self._run, name=f"rads-recorder-{self.path.stem}", daemon=True
@@ -506,15 +526,17 @@ class SessionRecorder:
         t = _as_float(fields.get("t", _NAN))
         regions = _get(snapshot, "regions")
         if regions is not None and regions is not self._last_regions:
-            data = _vertices_list(regions)
-            if self._last_regions is None or data != _vertices_list(self._last_regions):
-                self.event("regions", data, t=t)
+            key = _regions_key(regions)
+            if key != self._last_regions_key:
+                self.event("regions", _vertices_list(regions), t=t)
+                self._last_regions_key = key
             self._last_regions = regions
         limits = _get(snapshot, "limits")
         if limits is not None and limits is not self._last_limits:
             data_l = _limits_dict(limits)
-            if self._last_limits is None or data_l != _limits_dict(self._last_limits):
+            if data_l != self._last_limits_data:
                 self.event("limits", data_l, t=t)
+                self._last_limits_data = data_l
             self._last_limits = limits
         return self.record(fields, frame)
 
