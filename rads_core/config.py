@@ -285,9 +285,12 @@ class MpcConfig(_Section):
         doc="input: curvature vector kappa*[cos phi, sin phi] or paper's [phi, kappa]",
     )
     preview: bool = param(True, doc="use the valve model over the horizon")
-    slack_weight: float = param(1e6, 0.0, 1e12, doc="weight of position/region slack")
-    eps_abs: float = param(1e-7, 1e-12, 1e-2, doc="OSQP absolute tolerance")
-    eps_rel: float = param(1e-6, 1e-12, 1e-2, doc="OSQP relative tolerance")
+    slack_weight: float = param(
+        1.0, 0.0, 1e12,
+        doc="L1 weight of position/region slack [1/m] on the SI cost (1 mm costs like a 31 mm error; exact penalty)",
+    )
+    eps_abs: float = param(1e-5, 1e-12, 1e-2, doc="OSQP absolute tolerance (internal units: mm, mm^2 cost)")
+    eps_rel: float = param(1e-5, 1e-12, 1e-2, doc="OSQP relative tolerance")
     max_iter: int = param(4000, 1, 1_000_000, doc="OSQP iteration limit")
     input_weight_curvature: tuple[float, ...] = param(
         (1e-7, 1e-7), 0.0, 1e3, length=2,
@@ -299,9 +302,9 @@ class MpcConfig(_Section):
     )
     max_regions: int = param(8, 0, 64, doc="forbidden regions the QP has room for (one half-plane each)")
     region_margin: float = param(0.0, 0.0, 0.01, doc="extra clearance kept from forbidden regions [m]")
-    slack_weight_l2: float = param(1e3, 0.0, 1e12, doc="quadratic weight of the slack [1/m^2] (L1 weight: slack_weight [1/m])")
-    polish: bool = param(True, doc="OSQP solution polishing (active constraints to machine precision)")
-    time_limit: float = param(0.01, 0.0, 10.0, doc="OSQP time limit per solve [s] (0: none)")
+    slack_weight_l2: float = param(1e3, 0.0, 1e12, doc="quadratic weight of the slack [1/m^2] on the SI cost")
+    polish: bool = param(False, doc="OSQP solution polishing (active constraints to machine precision, ~0.2 ms)")
+    time_limit: float = param(0.0, 0.0, 10.0, doc="OSQP wall-clock limit per solve [s] (0: none; non-zero makes simulations load-dependent)")
 
     def _check(self) -> None:
         if self.cost_start > self.horizon:
