@@ -236,6 +236,8 @@ class ValveFit:
         Number of samples used.
     time_span : float
         ``t[-1] - t[0]`` [s].
+    residuals : ndarray, shape (n, 2)
+        ``model.position(t) - xy`` [m].
     """
 
     model: ValveModel

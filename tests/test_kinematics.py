@@ -358,3 +358,19 @@ def test_scalar_fast_path_matches_vectorised(geom: SheathGeometry, phi: float, f
     np.testing.assert_allclose(
         jacobian_curvature(geom, *c), jacobian_curvature(geom, [c[0]], [c[1]])[0], rtol=1e-13, atol=1e-18
     )
+
+
+def test_tip_pose_equals_eq7_times_eq10() -> None:
+    """H_t^0 = H_i^0 (eq. 7, printed matrix) . H_t^i (eq. 10)."""
+    phi, k = 0.9, 45.0
+    ell, lt = GEOM.arc_length, GEOM.link_length
+    cp, sp, ct, st_ = math.cos(phi), math.sin(phi), math.cos(k * ell), math.sin(k * ell)
+    h_i0 = np.array([
+        [cp * ct, -sp, cp * st_, cp * (1 - ct) / k],
+        [sp * ct, cp, sp * st_, sp * (1 - ct) / k],
+        [-st_, 0, ct, st_ / k],
+        [0, 0, 0, 1],
+    ])
+    h_ti = np.eye(4)
+    h_ti[2, 3] = lt
+    np.testing.assert_allclose(tip_pose(GEOM, phi, k), h_i0 @ h_ti, rtol=1e-13, atol=1e-16)
