@@ -113,3 +113,18 @@ def test_console_script_ahv_show() -> None:
     proc = subprocess.run([script, "ahv", "show"], capture_output=True, text=True, check=False, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert "heart rate: 42.2 BPM" in proc.stdout
+
+
+def test_fit_real_phantom_csv_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """`rads ahv fit` on the real phantom POI x/y (sampling rate ASSUMED 25 Hz)."""
+    src = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "heart-surface-motion" / "measuresPhantom.csv"
+    if not src.is_file():
+        pytest.fail(f"real heart-surface data missing: expected {src} (shared/ must sit beside the repository)")
+    data = np.genfromtxt(src, delimiter=",", names=True)
+    t = np.arange(data.size) / 25.0
+    csv = _write_csv(tmp_path / "phantom.csv", t, np.c_[data["poi_x"], data["poi_y"]])
+    assert main(["ahv", "fit", str(csv), "--out", str(tmp_path / "v.toml")]) == 0
+    out = capsys.readouterr().out
+    period = float(re.search(r"period (\d+\.\d+) s", out).group(1))  # type: ignore[union-attr]
+    assert period * 25.0 == pytest.approx(16.78, rel=0.01)
+    assert ValveModel.from_config(loads((tmp_path / "v.toml").read_text()).valve).period * 25 == pytest.approx(16.78, rel=0.01)
