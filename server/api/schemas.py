@@ -52,6 +52,8 @@ class _Strict(BaseModel):
 
 
 Coordinate = Annotated[float, Field(ge=-_COORD_MM, le=_COORD_MM)]
+# A vertex [x_mm, y_mm]: a list (strict mode refuses JSON arrays for tuples).
+Vertex = Annotated[list[Coordinate], Field(min_length=2, max_length=2)]
 
 
 class Point2Mm(BaseModel):
@@ -85,7 +87,7 @@ class AhvRequest(_Strict):
 class RegionRequest(_Strict):
     """``POST /api/regions``: a convex forbidden polygon in the image plane [mm]."""
 
-    vertices_mm: list[tuple[Coordinate, Coordinate]] = Field(
+    vertices_mm: list[Vertex] = Field(
         min_length=3, max_length=MAX_REGION_VERTICES,
         description="polygon vertices [[x_mm, y_mm], ...] in order, 3..32, convex",
     )
