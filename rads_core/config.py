@@ -136,7 +136,9 @@ class _Section:
         for f in dataclasses.fields(self):  # type: ignore[arg-type]
             key = f"{_section_name(self)}.{f.name}"
             value = getattr(self, f.name)
-            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+            default: Any = f.default
+            if default is dataclasses.MISSING:
+                default = f.default_factory()  # type: ignore[operator]
             kind = _kind(default)
             meta = f.metadata
             if kind is bool:
