@@ -599,12 +599,15 @@ def command_from_dict(data: dict[str, Any]) -> Any:
     for k in args:
         if k not in names:
             raise CommandError(k, f"unknown field for {kind} (known: {', '.join(sorted(names)) or 'none'})")
-    if cls is AddRegion and "vertices" in args:
-        args["vertices"] = tuple(tuple(v) for v in args["vertices"])
-    if cls is SetTrajectory and "waypoints" in args:
-        args["waypoints"] = tuple(tuple(v) for v in args["waypoints"])
-    if cls is SetTrajectory and "center" in args:
-        args["center"] = tuple(args["center"])
+    for name, nested in (("vertices", True), ("waypoints", True), ("center", False)):
+        if name in args and name in names:
+            try:
+                value = args[name]
+                if isinstance(value, (str, bytes)):
+                    raise TypeError(f"got a string {value!r}")
+                args[name] = tuple(tuple(v) for v in value) if nested else tuple(value)
+            except TypeError as exc:
+                raise CommandError(name, f"expected a list of coordinates: {exc}") from None
     try:
         return cls(**args)
     except TypeError as exc:

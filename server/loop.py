@@ -54,6 +54,10 @@ from .commands import (
     CommandError,
     CommandResult,
     ControlSettings,
+    EStop,
+    Hold,
+    Reset,
+    Start,
     apply_settings_command,
 )
 from .controllers import CONTROLLERS, ControlInput, ControlOutput, make_controller
@@ -291,6 +295,19 @@ def inflate_polygon(vertices: NDArray[np.float64], margin: float) -> NDArray[np.
     return out
 
 
+def _expected_mode(mode: Mode, cmd: Any) -> Mode:
+    """Mode after a (valid) mode command, for validating the commands queued behind it."""
+    if isinstance(cmd, EStop):
+        return Mode.ESTOP
+    if isinstance(cmd, Start):
+        return Mode.TRACKING
+    if isinstance(cmd, Hold):
+        return Mode.HOLD
+    if isinstance(cmd, Reset):
+        return Mode.IDLE
+    return mode
+
+
 class _Timer:
     __slots__ = ("t0", "last", "times")
 
@@ -378,6 +395,7 @@ class ControlService:
         self._pending = self._settings
         self._queue: collections.deque[Any] = collections.deque()
         self._cmd_lock = threading.Lock()
+        self._pending_mode: Mode | None = None
         self._region_objs: list[Any] = []
         self._clamp_regions: list[NDArray[np.float64]] = []
         self._region_key: Any = None
@@ -459,7 +477,9 @@ class ControlService:
                     return CommandResult(True, name, "queued for the next cycle",
                                          region_id=region_id)
                 if isinstance(command, MODE_COMMANDS):
-                    check_mode_command(self.supervisor.mode, command)
+                    mode = self._pending_mode or self.supervisor.mode
+                    check_mode_command(mode, command)
+                    self._pending_mode = _expected_mode(mode, command)
                     self._queue.append(command)
                     return CommandResult(True, name, "queued for the next cycle")
                 raise CommandError("", f"unknown command type {name}")
@@ -646,6 +666,7 @@ class ControlService:
         with self._cmd_lock:
             if not self._queue:
                 self._pending = self._settings
+                self._pending_mode = None
         return trs
 
     def _on_transition(self, tr: Transition, prev_mode: Mode, prev_reason: str | None,
