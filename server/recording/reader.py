@@ -324,9 +324,13 @@ class ReplayFrameSource:
         Start again from the first frame at the end (else ``latest()`` keeps returning the
         last frame in paced mode and None in as-fast mode once exhausted).
     rebase_time : bool
-        Paced mode: map the recorded exposure times onto ``clock`` (``t_exposure`` of the
-        first frame = clock at the first call, minus its recorded delay). As-fast mode:
-        ignored, recorded times are returned unchanged.
+        Paced mode: map the recorded times onto ``clock``: recorded time ``origin`` is the
+        clock at the first ``latest()`` call, so ``t_exposure = start + (t_rec - origin) /
+        speed`` (the recorded imaging delay is kept, scaled). As-fast mode: ignored,
+        recorded times are returned unchanged.
+    origin : float, optional
+        Recorded loop time that corresponds to the first call (default: the first frame's
+        cycle time; pass the recording's first cycle time to replay a whole session).
 
     Notes
     -----
@@ -342,6 +346,7 @@ class ReplayFrameSource:
         clock: Callable[[], float] | None = None,
         loop: bool = False,
         rebase_time: bool = True,
+        origin: float | None = None,
     ) -> None:
         self._own = not isinstance(recording, Recording)
         self.recording = Recording(recording) if self._own else recording  # type: ignore[arg-type]
@@ -362,6 +367,8 @@ class ReplayFrameSource:
             self._period = span + (dt if dt > 0 else 0.04)
         else:
             self._period = 0.0
+        self._origin = float(origin) if origin is not None else (
+            float(self._t[0]) if self._n else 0.0)
         self._start: float | None = None
         self._next = 0  # as-fast mode: next position to return
         self._served = -1  # absolute position (loops included) of the last frame returned
@@ -406,21 +413,24 @@ class ReplayFrameSource:
         if self._start is None:
             self._start = now
         elapsed = (now - self._start) * self.speed
-        target = self._t[0] + elapsed
+        target = self._origin + elapsed
+        if target < self._t[0] - 1e-9:
+            return None  # the first frame is not due yet
         if self.loop and self._period > 0:
-            cycles = int(elapsed // self._period)
-            pos = int(np.searchsorted(self._t, target - cycles * self._period, side="right")) - 1
+            cycles = int((target - self._t[0]) // self._period)
+            pos = int(np.searchsorted(self._t, target - cycles * self._period + 1e-9,
+                                      side="right")) - 1
             absolute = cycles * self._n + max(pos, 0)
         else:
-            pos = int(np.searchsorted(self._t, target, side="right")) - 1
+            pos = int(np.searchsorted(self._t, target + 1e-9, side="right")) - 1
             absolute = min(max(pos, 0), self._n - 1)
         frame = self._make(absolute, 0.0)
         if not self.rebase_time:
             return frame
-        # recorded (exposure) time -> clock: start + (t_rec - t_rec[0]) / speed
+        # recorded (exposure) time -> clock: start + (t_rec - origin) / speed
         return Frame(
             image=frame.image, index=frame.index,
-            t_exposure=float(self._start + (frame.t_exposure - self._t[0]) / self.speed),
+            t_exposure=float(self._start + (frame.t_exposure - self._origin) / self.speed),
         )
 
     def close(self) -> None:
