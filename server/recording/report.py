@@ -297,7 +297,8 @@ def compute_metrics(
     errors: dict[str, ErrorMetrics] = {}
     projected: dict[str, ErrorMetrics] = {}
     notes: list[str] = []
-    need_projection = bool(s.region_times) or bool(
+    any_region = any(len(v) for _, v in s.region_times)
+    need_projection = any_region or bool(
         (np.abs(s.target[m]) > s.position_max + 1e-12).any()
     )
     intrusion: float | None = None
@@ -315,7 +316,7 @@ def compute_metrics(
             pm = error_metrics(tip, _project(ref.copy(), tt, s), name)
             if pm is not None:
                 projected[name] = pm
-            if intrusion is None and s.region_times:
+            if intrusion is None and any_region:
                 intrusion = _intrusion(tip, tt, s)
     if s.true is None:
         notes.append("no true tip (hardware run): errors are against the measured/estimated tip")
