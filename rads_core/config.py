@@ -222,7 +222,7 @@ class SegmentationConfig(_Section):
     iterations: int = param(800, 1, 1_000_000, doc="RANSAC iterations n")
     radius_tolerance: float = param(0.3, 0.0, 1.0, doc="allowed radius band, fraction of sheath radius")
     inlier_tolerance_px: float = param(1.5, 0.1, 20.0, doc="inlier distance to the circle [px]")
-    min_coverage: float = param(0.5, 0.0, 1.0, doc="fraction of the transducer-facing half circle covered by inliers")
+    min_coverage: float = param(0.5, 0.0, 1.0, doc="fraction of each quarter of the transducer-facing half circle covered by inliers")
     window_radius: float = param(0.004, 0.0, 0.1, doc="search window half-size around the prediction [m] (0: full frame)")
     seed: int = param(0, 0, 2**31 - 1, doc="RANSAC random seed")
     max_edge_points: int = param(1500, 10, 1_000_000, doc="edge points kept for RANSAC (seeded subsample above)")
@@ -468,6 +468,9 @@ class RecordingConfig(_Section):
     enabled: bool = param(False, doc="record sessions")
     directory: str = param("recordings", doc="where recordings are written")
     frame_every: int = param(1, 0, 10000, doc="store every k-th frame (0: none)")
+    flush_interval: float = param(0.5, 0.01, 1.0, doc="writer flush period: a crash loses at most this [s]")
+    queue_size: int = param(256, 1, 100000, doc="records buffered for the writer before drops are counted")
+    compression_level: int = param(1, 0, 9, doc="deflate level of the frames (0: uncompressed)")
 
 
 @dataclass(frozen=True)

@@ -10,9 +10,11 @@ Pipeline (paper Fig. 4 b-d, Algorithm 2):
    (II) preliminary test ``suffice(m_c)``: finite, radius within
    ``sheath_radius * (1 +- radius_tolerance)``, centre inside the image (or the search window);
    cost ``C(m_c, x_c) = 1`` when ``| ||x_c - c|| - r | <= inlier_tolerance_px``, consensus
-   ``J_c = sum C`` counted chunk by chunk; the model is acceptable only if its inliers cover at
-   least ``min_coverage`` of ``coverage_bins`` angular bins of the half circle facing the
-   transducer (up, row 0) and ``J_c >= min_inliers``;
+   ``J_c = sum C`` counted chunk by chunk (an inlier's intensity gradient must also be within
+   ``max_normal_angle`` of the circle normal, with one gradient sign per circle); the model is
+   acceptable only if its inliers cover at least ``min_coverage`` of the angular bins
+   (``coverage_bins`` over the half circle facing the transducer, up, row 0) in *each* of the
+   two quarters of that half, and ``J_c >= max(min_inliers, min_arc_fraction * pi * r)``;
    (III) evaluation: the acceptable model with the largest consensus is kept.
 
 4. Refinement: geometric least squares (Gauss-Newton on ``||x - c|| - r``) on the inliers,
@@ -145,7 +147,7 @@ def as_gray_u8(image: ArrayLike) -> NDArray[np.uint8]:
                 f = f * 255.0
             elif np.issubdtype(arr.dtype, np.integer) and hi > 255.0:
                 f = f * (255.0 / hi)
-        arr = np.clip(f, 0.0, 255.0).astype(np.uint8)
+        arr = np.rint(np.clip(f, 0.0, 255.0)).astype(np.uint8)
     if arr.ndim == 3:
         code = cv2.COLOR_BGR2GRAY if arr.shape[2] == 3 else cv2.COLOR_BGRA2GRAY
         arr = cv2.cvtColor(np.ascontiguousarray(arr), code)
@@ -374,7 +376,8 @@ def _ransac(
         theta = np.arctan2(-ddy, ddx)  # (0, pi)
         b = np.minimum((theta * (bins / math.pi)).astype(np.int64), bins - 1)
         occ = np.bincount(ci * bins + b, minlength=ncand * bins).reshape(ncand, bins) > 0
-        cov = occ.sum(axis=1) / bins
+        half = bins // 2  # both quarters facing the transducer must be covered
+        cov = np.minimum(occ[:, :half].mean(axis=1), occ[:, bins - half :].mean(axis=1))
         need = np.maximum(cfg.min_inliers, cfg.min_arc_fraction * math.pi * ccr)
         # (III) evaluation: largest consensus among the acceptable models
         acceptable = (cov >= cfg.min_coverage) & (counts >= need)
@@ -423,13 +426,17 @@ def _inlier_mask(
 
 
 def _coverage(pts: NDArray[np.float64], cx: float, cy: float, bins: int) -> float:
+    """Coverage of the transducer-facing half circle: the smaller of the occupied-bin
+    fractions of its two quarters (left-up and right-up)."""
     dy = pts[:, 1] - cy
     up = dy < 0
     if not up.any():
         return 0.0
     theta = np.arctan2(-dy[up], pts[up, 0] - cx)
     b = np.minimum((theta * (bins / math.pi)).astype(np.int64), bins - 1)
-    return float(np.unique(b).size) / bins
+    occ = np.bincount(b, minlength=bins) > 0
+    half = bins // 2
+    return float(min(occ[:half].mean(), occ[bins - half :].mean()))
 
 
 def segment_tip(
@@ -559,7 +566,18 @@ def segment_tip(
         t3 = time.perf_counter()
         timings["ransac"] += t3 - t2
         if model is None:
-            last = Detection(False, reason=reason, edge_points=n_edges)
+            radius_seen = None
+            if not is_window:
+                # is there a clear circle of the wrong size (e.g. a wrong pixel spacing)?
+                _, wide, _, _ = _ransac(
+                    pts, pnorm, seg_cfg, 0.5 * r_nom, 2.5 * r_hi, box, w, rng
+                )
+                if wide is not None and not (r_lo <= wide[2] <= r_hi):
+                    reason, radius_seen = "radius out of band", wide[2]
+                elif reason == "radius out of band":
+                    reason = "no consensus"
+                timings["ransac"] += time.perf_counter() - t3
+            last = Detection(False, reason=reason, radius_px=radius_seen, edge_points=n_edges)
             continue
         # refinement on the inliers among all edge points of the region
         cx, cy, r = model

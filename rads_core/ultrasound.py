@@ -388,7 +388,7 @@ class UltrasoundRenderer:
         n_clutter = self._draw_clutter(frame, rng) if clutter else 0
         visibility = 0.0
         if sheath_visible:
-            sigma_z = cfg.slice_thickness / 2.3548
+            sigma_z = cfg.slice_thickness / (2.0 * math.sqrt(2.0 * math.log(2.0)))
             fade_z = math.exp(-0.5 * (out_of_plane_m / sigma_z) ** 2)
             fade_v = 1.0 / (1.0 + (speed / cfg.fade_speed) ** 4)
             visibility = fade_z * fade_v
