@@ -393,3 +393,22 @@ def test_recording_a_simulated_run_reads_back_the_snapshots(tmp_path: Path) -> N
         assert r.frame_table("index").tolist() == new_indices[::2]
         for i, idx in enumerate(r.frame_table("index")):
             np.testing.assert_array_equal(r.frame(i), seen[int(idx)])
+
+
+def test_open_session_recorder_follows_the_config(tmp_path: Path) -> None:
+    from server.recording import open_session_recorder
+
+    cfg = replace(RadsConfig(), recording={"directory": str(tmp_path / "recs"), "queue_size": 7,
+                                           "flush_interval": 0.1, "compression_level": 0})
+    assert open_session_recorder(cfg) is None
+    rec = open_session_recorder(replace(cfg, recording={"enabled": True}), prefix="exp")
+    assert rec is not None
+    assert rec.path.parent == tmp_path / "recs" and rec.id.startswith("exp-")
+    assert rec._queue.maxsize == 7 and rec.flush_interval == 0.1
+    rec.record({"t": 0.0}, np.ones((4, 4), np.uint8))
+    rec.close()
+    with h5py.File(rec.path, "r") as f:
+        assert f["frames/images"].compression is None
+        assert f["frames/images"][0].tolist() == np.ones((4, 4)).tolist()
+    with pytest.raises(RecordingError, match="flush_interval"):
+        SessionRecorder(tmp_path / "x.h5", flush_interval=2.0)

@@ -17,6 +17,8 @@ from .writer import (
     FieldSpec,
     RecordingError,
     SessionRecorder,
+    new_recording_path,
+    open_session_recorder,
     record_from_snapshot,
 )
 
@@ -31,5 +33,7 @@ __all__ = [
     "ReplayFrameSource",
     "SessionRecorder",
     "list_recordings",
+    "new_recording_path",
+    "open_session_recorder",
     "record_from_snapshot",
 ]

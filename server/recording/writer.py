@@ -90,6 +90,7 @@ __all__ = [
     "RecordingError",
     "SessionRecorder",
     "new_recording_path",
+    "open_session_recorder",
     "record_from_snapshot",
     "software_version",
 ]
@@ -194,6 +195,22 @@ def new_recording_path(directory: str | os.PathLike[str], prefix: str = "rads") 
         if not p.exists():
             return p
     raise RecordingError(f"no free recording name in {d} for {stamp}")
+
+
+def open_session_recorder(
+    cfg: RadsConfig, *, prefix: str = "rads", force: bool = False,
+    metadata: Mapping[str, Any] | None = None,
+) -> SessionRecorder | None:
+    """A recorder in ``cfg.recording.directory`` when ``cfg.recording.enabled`` (or ``force``).
+
+    What ``rads serve`` / ``rads experiment`` call: pass the result as
+    ``ControlService(..., recorder=...)`` and ``close()`` it at shutdown. Returns None when
+    recording is off.
+    """
+    if not (cfg.recording.enabled or force):
+        return None
+    path = new_recording_path(cfg.recording.directory, prefix)
+    return SessionRecorder(path, cfg, metadata=metadata)
 
 
 def _check_schema(fields: Sequence[FieldSpec]) -> tuple[FieldSpec, ...]:
@@ -384,12 +401,15 @@ class SessionRecorder:
         ``recording.frame_every`` and the fallback frame shape.
     frame_every : int, optional
         Store every k-th new frame (0: none); default ``cfg.recording.frame_every``.
-    queue_size : int
-        Bound of the record queue; a full queue drops the record (counted).
-    flush_interval : float
-        Seconds between flushes of the writer thread, ``0 < flush_interval <= 1``.
-    compression_level : int
-        Deflate level 0..9 for the frames (0: uncompressed) and 1..9 for the cycle columns.
+    queue_size : int, optional
+        Bound of the record queue; a full queue drops the record (counted); default
+        ``cfg.recording.queue_size``.
+    flush_interval : float, optional
+        Seconds between flushes of the writer thread, ``0 < flush_interval <= 1``; default
+        ``cfg.recording.flush_interval``.
+    compression_level : int, optional
+        Deflate level 0..9 for the frames (0: uncompressed; the cycle columns use at least
+        1); default ``cfg.recording.compression_level``.
     extra_fields : sequence of FieldSpec
         Additional per-cycle columns (same layout as :data:`CYCLE_FIELDS`).
     metadata : mapping, optional
@@ -407,15 +427,19 @@ class SessionRecorder:
         cfg: RadsConfig | None = None,
         *,
         frame_every: int | None = None,
-        queue_size: int = 256,
-        flush_interval: float = 0.5,
-        compression_level: int = 1,
+        queue_size: int | None = None,
+        flush_interval: float | None = None,
+        compression_level: int | None = None,
         extra_fields: Iterable[FieldSpec] = (),
         metadata: Mapping[str, Any] | None = None,
     ) -> None:
         self.cfg = cfg if cfg is not None else RadsConfig()
+        rc = self.cfg.recording
+        queue_size = rc.queue_size if queue_size is None else queue_size
+        flush_interval = rc.flush_interval if flush_interval is None else flush_interval
+        compression_level = rc.compression_level if compression_level is None else compression_level
         self.path = Path(path)
-        self.frame_every = int(self.cfg.recording.frame_every if frame_every is None else frame_every)
+        self.frame_every = int(rc.frame_every if frame_every is None else frame_every)
         if self.frame_every < 0:
             raise RecordingError(f"frame_every must be >= 0, got {self.frame_every}")
         if not 0.0 < float(flush_interval) <= 1.0:
