@@ -120,7 +120,7 @@ class LoopStats:
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able dict (seconds, except ``stage_ms``)."""
-        d = dataclasses.asdict(self)
+        d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         for k in ("stages", "stages_p99", "stage_ms"):
             d[k] = dict(getattr(self, k))
         return d
@@ -642,6 +642,20 @@ class ControlService:
         self._a_prev = np.zeros(2)
         self.backlash.reset()
 
+    def _reanchor(self, z: NDArray[np.float64]) -> None:
+        """Restart the EKF at the commanded input with the bias that explains ``z``.
+
+        Used in the divergence hold: the motors are still, so the (delayed) measurement is
+        the present tip; the model's error is put into the bias state.
+        """
+        from rads_core.kinematics import input_to_tip
+
+        f = np.asarray(input_to_tip(self.geom, self._u_cmd, self.parametrisation), float)[:2]
+        self.ekf.reset(self._u_cmd, bias=np.asarray(z, float) - f)
+        self._est_hist.clear()
+        self._events.append(f"estimator re-anchored on the measurement ({z[0] * 1e3:.2f}, "
+                            f"{z[1] * 1e3:.2f}) mm")
+
     def _drain_commands(self, t: float) -> list[Transition]:
         with self._cmd_lock:
             cmds = list(self._queue)
@@ -681,7 +695,7 @@ class ControlService:
                 self.actuators.enable()
             self._tracking_since = t
             if prev_mode is Mode.IDLE or (prev_mode is Mode.HOLD and prev_reason in (
-                    "non_finite", "divergence", "qp_failure")):
+                    "non_finite", "qp_failure")):
                 self._restart_estimation()
             else:
                 self.controller.reset()
@@ -770,6 +784,9 @@ class ControlService:
         if meas is not None and j_step is not None and np.all(np.isfinite(meas)):
             est = self.ekf.update(meas, exposure_step=max(j_step, 0))
             gated = est.reason == "gated"
+            if gated and sup.mode is Mode.HOLD and sup.hold_reason == "divergence":
+                self._reanchor(meas)
+                gated = False
         est = self.ekf.estimate()
         self._est_hist.append((est.step, est.p.copy()))
         timer.mark("ekf")

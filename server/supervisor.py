@@ -15,8 +15,10 @@ tracking   hold (``frame_timeout``: no new frame      the same good-frame recove
            backwards``)
 tracking   hold (``overrun``: ``overruns_hold``       ``recover_frames`` cycles without overrun
            overruns in a row, real-time clock only)
-tracking   hold (``non_finite``, ``divergence``,       ``Start`` (the estimator is re-initialised)
-           ``qp_failure``)
+tracking   hold (``divergence``: ``divergence_frames`` the loop re-anchors the estimator on the
+           measurements in a row rejected by the     next measurement (motors are still), then
+           EKF gate)                                  ``recover_frames`` good frames
+tracking   hold (``non_finite``, ``qp_failure``)      ``Start`` (the estimator is re-initialised)
 any        estop (``estop``)                          ``Reset`` -> idle
 any        fault (``drive``, ``following_error``,     ``Reset`` -> idle
            ``exception``)
@@ -76,7 +78,8 @@ class Mode(enum.StrEnum):
 
 
 #: Hold causes that clear by themselves once the condition is gone.
-AUTO_RECOVER = frozenset({"lost_tip", "frame_timeout", "frame_time_backwards", "overrun"})
+AUTO_RECOVER = frozenset({"lost_tip", "frame_timeout", "frame_time_backwards", "overrun",
+                          "divergence"})
 
 
 @dataclass(frozen=True)

@@ -101,7 +101,7 @@ def test_overruns_hold_and_recover() -> None:
     assert sup.mode is Mode.TRACKING
 
 
-def test_latched_holds_non_finite_divergence_qp() -> None:
+def test_holds_non_finite_divergence_qp() -> None:
     sup = _tracking()
     tr = sup.observe(Observation(finite=False))
     assert tr is not None and tr.cause == "non_finite"
@@ -111,7 +111,10 @@ def test_latched_holds_non_finite_divergence_qp() -> None:
     for _ in range(CFG.supervisor.divergence_frames):
         sup.observe(Observation(new_frame=True, frame_age=0.0, tip_found=True, gated=True))
     assert sup.mode is Mode.HOLD and sup.hold_reason == "divergence"
-    sup.command(Start())
+    # the loop re-anchors the estimator; good frames then resume tracking by themselves
+    for _ in range(CFG.supervisor.recover_frames):
+        sup.observe(_good())
+    assert sup.mode is Mode.TRACKING
     for _ in range(CFG.supervisor.qp_failures_hold):
         assert sup.mode is Mode.TRACKING
         sup.observe_control(qp_ok=False, finite=True)
