@@ -228,8 +228,8 @@ class Console3D:
         return True
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
-        client.camera.position = (70.0, -90.0, 60.0)
-        client.camera.look_at = (0.0, 0.0, 15.0)
+        client.camera.position = (-38.0, -66.0, 72.0)
+        client.camera.look_at = (0.0, 0.0, 19.0)
         client.camera.up_direction = (0.0, 0.0, 1.0)
         if self._token is None:
             return
@@ -284,9 +284,10 @@ class Console3D:
         self._image_centre = centre
         # Rotation pi about x: viser draws image rows along -y_local; base y points up the image.
         z0 = self.geom.straight_length * MM
-        placeholder = np.full((us.height_px // 4, us.width_px // 4, 3), 20, dtype=np.uint8)
+        placeholder = np.full((us.height_px // 4, us.width_px // 4, 4), 20, dtype=np.uint8)
+        placeholder[..., 3] = 120
         self._image = sc.add_image("/us/image", placeholder, render_width=w_mm, render_height=h_mm,
-                                   format="jpeg", jpeg_quality=70, wxyz=(0.0, 1.0, 0.0, 0.0),
+                                   format="png", wxyz=(0.0, 1.0, 0.0, 0.0),
                                    position=(float(centre[0]), float(centre[1]), z0),
                                    cast_shadow=False, receive_shadow=False)
         self._ref = sc.add_icosphere("/targets/reference", radius=0.8, color=(63, 184, 214), position=(0, 0, z0))
@@ -519,9 +520,18 @@ class Console3D:
             if now - self._last_image_t >= self._image_period and frame_key != self._last_frame_key:
                 self._last_image_t = now
                 self._last_frame_key = frame_key
-                bgr = annotate(snap, self.cfg)
-                self._image.image = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+                self._image.image = self._texture(annotate(snap, self.cfg))
             self._update_numbers(st)
+
+    def _texture(self, bgr: np.ndarray) -> np.ndarray:
+        """Half-resolution RGBA texture: translucent, so the sheath below the plane shows."""
+        small = cv2.resize(bgr, (bgr.shape[1] // 2, bgr.shape[0] // 2), interpolation=cv2.INTER_AREA)
+        rgba = cv2.cvtColor(small, cv2.COLOR_BGR2RGBA)
+        rgba[..., 3] = 200
+        us = self.cfg.ultrasound
+        deep = int(round(us.depth / us.pixel_spacing / 2))
+        rgba[deep:, :, 3] = 70  # below the imaging depth: no echo, mostly see-through
+        return rgba
 
     def _sync_regions(self, server: viser.ViserServer, st: dict[str, Any], z_plane: float) -> None:
         key = (tuple((r["id"], tuple(r["vertices_mm"])) for r in st["regions"]), round(z_plane, 1))
