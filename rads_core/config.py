@@ -357,7 +357,7 @@ class HysteresisConfig(_Section):
     enabled: bool = param(True, doc="apply the compensation")
     alpha_plus: tuple[float, ...] = param((0.02, 0.02), -1.0, 1.0, length=2, doc="upper contact position per pulley [rad]")
     alpha_minus: tuple[float, ...] = param((-0.02, -0.02), -1.0, 1.0, length=2, doc="lower contact position per pulley [rad]")
-    velocity_threshold: float = param(0.05, 0.0, 100.0, doc="pulley speed below which no switch happens [rad/s]")
+    velocity_threshold: float = param(0.01, 0.0, 100.0, doc="pulley speed below which no switch happens [rad/s] (closed-loop tuned: 0.05 lets slow reversals creep through the play)")
 
 
 @dataclass(frozen=True)
@@ -406,7 +406,7 @@ class LoopConfig(_Section):
     pid_kp: float = param(2.5, 0.0, 100.0, doc="PID baseline proportional gain [1/s]")
     pid_ki: float = param(0.5, 0.0, 1000.0, doc="PID baseline integral gain [1/s^2]")
     pid_kd: float = param(0.0, 0.0, 10.0, doc="PID baseline derivative gain [1]")
-    region_margin: float = param(0.0, 0.0, 0.005, doc="forbidden regions inflated by this margin for the last-line clamp [m] (the MPC has mpc.region_margin)")
+    region_margin: float = param(1e-4, 0.0, 0.005, doc="safety margin kept from forbidden regions: the loop inflates them by it for the MPC and the last-line clamp [m]")
     stats_window: int = param(1000, 10, 100000, doc="cycles kept for the loop timing statistics")
 
 
