@@ -708,9 +708,9 @@ class ControlService:
         key = (id(s.regions), self.cfg.loop.region_margin)
         if key != self._region_key:
             m = self.cfg.loop.region_margin
-            self._region_objs = [ConvexRegion(np.asarray(v, float)) for v in s.regions.values()]
-            self._clamp_regions = [inflate_polygon(np.asarray(r.vertices, float), m)
-                                   for r in self._region_objs]
+            self._region_objs = [ConvexRegion(inflate_polygon(ConvexRegion(v).vertices, m))
+                                 for v in s.regions.values()]
+            self._clamp_regions = [np.asarray(r.vertices, float) for r in self._region_objs]
             self._region_key = key
         return self._region_objs
 
