@@ -128,7 +128,9 @@ class _PacedSource:
                     return self._last
                 return self._serve(due % n, due)
             self.exhausted = True
-            return self._last if self._last is not None else self._serve(n - 1, n - 1)
+            if self._last is not None and self._last.index == n - 1:
+                return self._last
+            return self._serve(n - 1, n - 1)
         if self._last is not None and self._last.index == due:
             return self._last
         return self._serve(due, due)
