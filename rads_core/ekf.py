@@ -323,6 +323,7 @@ class DelayedEkf:
         a_arr = _check_vec2("a", a)
         if not np.all(np.isfinite(a_arr)):
             raise ValueError(f"a: increment must be finite, got {a_arr.tolist()}")
+        self._set_floor(np.asarray(input_jacobian(self.geom, self.x[:2], self.parametrisation)))
         Q = self._Qconst.copy()
         sa = self.cfg.process_std
         Q[:2, :2] += self._Qu_floor
@@ -411,7 +412,6 @@ class DelayedEkf:
         u = self.x[:2].copy()
         b = self.x[self._sb].copy()
         tip, jac = self._kin(u)
-        self._set_floor(jac)
         p = tip.copy()
         p[:2] += b
         H = self._H

@@ -19,12 +19,13 @@ out-of-plane distance is ``p_z + z_s - z_plane``.
 
 Motor profile (per joint, each substep ``dt``)::
 
-    v_des = sign(e) * min(|e| / max(tau, dt), sqrt(2 a_max |e|), v_max),  e = q - m
+    v_des = sign(e) * min(|e| / max(tau, dt), v_brake(|e|), v_max),  e = q - m
     v    <- v + clip(v_des - v, -a_max dt, a_max dt)
     m    <- m + v dt
 
 i.e. a first-order lag of time constant ``tau`` whose speed and acceleration are limited,
-with a braking-distance cap so it stops without overshooting.
+with the discrete braking speed ``v_brake`` (``v^2/(2 a) + v dt/2 = |e|``) as a cap so it
+stops without overshooting.
 """
 
 from __future__ import annotations
@@ -160,16 +161,17 @@ class SimulatedPlant:
         err = self.setpoint - self.motor
         abs_err = np.abs(err)
         tau = max(self.cfg.motor_lag, dt)
-        v_des = np.sign(err) * np.minimum(
-            np.minimum(abs_err / tau, np.sqrt(2.0 * self._amax * abs_err)), self._vmax
-        )
+        # discrete braking speed: stopping from it with decelerations of a_max dt per
+        # substep covers exactly |e| (v^2 / (2 a) + v dt / 2 = |e|)
+        adt = self._amax * dt
+        brake = adt * (np.sqrt(0.25 + 2.0 * abs_err / (adt * dt)) - 0.5)
+        v_des = np.sign(err) * np.minimum(np.minimum(abs_err / tau, brake), self._vmax)
         dv = np.clip(v_des - self.velocity, -self._amax * dt, self._amax * dt)
         self.velocity = np.clip(self.velocity + dv, -self._vmax, self._vmax)
         self.motor = self.motor + self.velocity * dt
         travel = self.limits.stage_travel
-        if abs(self.motor[2]) > travel:
+        if abs(self.motor[2]) > travel:  # end stop (setpoints are clipped: round-off only)
             self.motor[2] = math.copysign(travel, self.motor[2])
-            self.velocity[2] = 0.0
         self.tendon = play_operator(self.tendon, self.motor[:2], self._width)
         self.t += dt
 

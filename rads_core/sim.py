@@ -485,9 +485,12 @@ class SimWorld:
             if frames < 1:
                 raise ValueError(f"frames: must be >= 1, got {frames}")
             length = frames * self.frame_period
-            # a window of n frames starting now covers the next n exposures
-            t_start = self.t0 + math.ceil((t_start - self.t0) / self.frame_period - 1e-9) * self.frame_period
-            t_start -= 0.5 * self.frame_period
+            # a window of n frames covers the next n exposures (from now or from start)
+            if start is None:
+                first = self._next_frame
+            else:
+                first = math.ceil((t_start - self.t0) / self.frame_period - 1e-9)
+            t_start = self.t0 + (first - 0.5) * self.frame_period
         elif duration is not None:
             if not duration > 0.0:
                 raise ValueError(f"duration: must be > 0 s, got {duration!r}")
