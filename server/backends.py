@@ -103,6 +103,10 @@ def build_backend(name: str, cfg: RadsConfig, clock: Clock, seed: int | None = N
 # ======================================================================================
 
 
+#: Reply timeout floor of the fake-serial rig [s] (the fake drives run the simulator).
+FAKE_SERIAL_MIN_TIMEOUT = 0.5
+
+
 def build_fake_serial_backend(cfg: RadsConfig, clock: Clock, seed: int | None = None) -> Backend:
     """The real Elmo driver against three fake drives on real pyserial ports (ptys), with the
     simulated plant and ultrasound behind them (engineer F).
@@ -115,6 +119,11 @@ def build_fake_serial_backend(cfg: RadsConfig, clock: Clock, seed: int | None = 
     shared world (``inject(...)``, ``truth()``) with ``world.fake_drives`` for protocol faults
     (``misbehave("silent")``, ``hangup()``, ``inject_fault(...)``).
 
+    The fakes integrate (and render) the simulation inside their replies, on the same CPU as
+    the loop, so the reply timeout is at least :data:`FAKE_SERIAL_MIN_TIMEOUT`. With a
+    simulated clock, after a big jump call ``backend.truth()`` before the next drive command,
+    so the integration does not happen inside a reply.
+
     Parameters
     ----------
     cfg : RadsConfig
@@ -125,10 +134,13 @@ def build_fake_serial_backend(cfg: RadsConfig, clock: Clock, seed: int | None = 
     seed : int, optional
         World seed (default ``cfg.plant.seed``).
     """
+    from rads_core.config import replace
     from rads_core.sim import SimWorld
     from server.hardware.backend import axis_specs, open_fake_rig
     from server.hardware.sim_rig import SimWorldJoints
 
+    # the fakes integrate (and render) the simulation inside their replies on a shared CPU
+    cfg = replace(cfg, hardware={"timeout": max(cfg.hardware.timeout, FAKE_SERIAL_MIN_TIMEOUT)})
     world = SimWorld(cfg, clock.now, seed)
     joints = SimWorldJoints(world, [spec.scale for spec in axis_specs(cfg)])
     try:

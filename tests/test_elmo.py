@@ -28,6 +28,10 @@ from server.hardware.fake_elmo import MF_LIMIT_SWITCH, FakeElmoDrive, Trapezoida
 
 # ---------------------------------------------------------------------------------- fixtures
 
+#: Reply timeout in the tests [s]: long enough that a loaded 2-core machine does not make a
+#: healthy fake miss it, short enough for the fault paths (which wait it out).
+TIMEOUT = 0.2
+
 
 class ManualClock:
     """A clock the test moves by hand."""
@@ -48,14 +52,14 @@ def fake() -> Iterator[FakeElmoDrive]:
 
 @pytest.fixture
 def drive(fake: FakeElmoDrive) -> Iterator[ElmoDrive]:
-    d = ElmoDrive.open(fake.port, name="pulley_x", baud=19200, timeout=0.05, retries=2)
+    d = ElmoDrive.open(fake.port, name="pulley_x", baud=19200, timeout=TIMEOUT, retries=2)
     yield d
     d.close()
 
 
 @pytest.fixture
 def rig(cfg: RadsConfig) -> Iterator[tuple[ElmoActuators, list[FakeElmoDrive]]]:
-    act, fakes = open_fake_rig(cfg)
+    act, fakes = open_fake_rig(replace(cfg, hardware={"timeout": TIMEOUT}))
     yield act, fakes
     act.close()
     for f in fakes:
@@ -139,11 +143,11 @@ def test_queries_and_moves(fake: FakeElmoDrive, drive: ElmoDrive) -> None:
 def test_without_echo(cfg: RadsConfig) -> None:
     fake = FakeElmoDrive(echo=False)
     try:
-        d = ElmoDrive.open(fake.port, name="pulley_y", timeout=0.05, echo=False)
+        d = ElmoDrive.open(fake.port, name="pulley_y", timeout=TIMEOUT, echo=False)
         assert d.position() == 0
         d.close()
         # a driver expecting the RS-232 echo from a drive with EO=0 sees a wrong echo
-        d = ElmoDrive.open(fake.port, name="pulley_y", timeout=0.05, echo=True, retries=0)
+        d = ElmoDrive.open(fake.port, name="pulley_y", timeout=TIMEOUT, echo=True, retries=0)
         with pytest.raises(ElmoProtocolError, match="wrong echo"):
             d.position()
         d.close()
@@ -218,7 +222,7 @@ def test_read_fault_paths_are_retried_writes_are_not(
 
 
 def test_slow_reply_times_out_and_the_next_exchange_recovers(fake: FakeElmoDrive, drive: ElmoDrive) -> None:
-    fake.misbehave("slow", count=1, delay=0.15)
+    fake.misbehave("slow", count=1, delay=2.5 * TIMEOUT)
     with pytest.raises(ElmoTimeout, match="no reply"):
         drive.set("SP", 2000)
     assert fake.log.count("SP=2000") == 1
@@ -243,7 +247,7 @@ def test_hardware_limit_switch_latches_a_fault() -> None:
     clock = ManualClock()
     fake = FakeElmoDrive(TrapezoidalAxis(clock), hardware_limits=(-100, 100))
     try:
-        d = ElmoDrive.open(fake.port, name="stage", timeout=0.05)
+        d = ElmoDrive.open(fake.port, name="stage", timeout=TIMEOUT)
         d.motor_on()
         d.set_profile(1000, 100_000)
         d.move_absolute(500)

@@ -212,6 +212,8 @@ class FakeElmoDrive:
         self.echo = echo
         self.name = name
         self.log: list[str] = []
+        #: exceptions raised by the mechanics (the fake then does not answer, like a dead drive)
+        self.errors: list[str] = []
         self._vars: dict[str, float] = {"SP": 100_000.0, "AC": 1_000_000.0, "DC": 1_000_000.0, "PA": 0.0}
         self._mo = 0
         self._um = UNIT_MODE_POSITION
@@ -342,13 +344,18 @@ class FakeElmoDrive:
             pass
 
     def _handle(self, text: str, mode: str | None) -> None:
+        failed = False
         with self._lock:
             self.log.append(text)
-            self._check_limit_switches()
-            reply, ok = self._execute(text)
+            try:
+                self._check_limit_switches()
+                reply, ok = self._execute(text)
+            except Exception as exc:  # noqa: BLE001 - the mechanics failed: a dead drive says nothing
+                self.errors.append(f"{text}: {type(exc).__name__}: {exc}")
+                failed = True
         if mode is not None:
             self._consume_mode()
-        if mode == "silent":
+        if mode == "silent" or failed:
             return
         if ok:
             out = (reply + ";").encode("ascii")
