@@ -164,3 +164,25 @@ def test_error_metrics_bad_shapes() -> None:
     with pytest.raises(ValueError, match="tip shape"):
         error_metrics(np.zeros((3, 2)), np.zeros((4, 2)), "x")
     assert error_metrics(np.full((3, 2), np.nan), np.zeros((3, 2)), "x") is None
+
+
+def test_simulation_target_is_desired_plus_true_valve(tmp_path: Path) -> None:
+    """With a true valve recorded, errors are against r_d + true valve, not the model."""
+    n = 200
+    t = T * np.arange(n)
+    model = np.stack([0.003 * np.sin(4.4 * t), 0.005 * np.cos(4.4 * t)], axis=1)
+    true_valve = 1.1 * model  # the patient's valve moves 10 % more than the model
+    with SessionRecorder(tmp_path / "v.h5", queue_size=n + 10) as rec:
+        for k in range(n):
+            tip = true_valve[k] + np.array([0.0002, 0.0])
+            rec.record({"t": t[k], "mode": "tracking", "valve_enabled": 1,
+                        "desired_x": 0.0, "desired_y": 0.0,
+                        "reference_x": model[k, 0], "reference_y": model[k, 1],
+                        "valve_x": model[k, 0], "valve_y": model[k, 1],
+                        "true_valve_x": true_valve[k, 0], "true_valve_y": true_valve[k, 1],
+                        "true_x": tip[0], "true_y": tip[1]})
+    with Recording(tmp_path / "v.h5") as rec:
+        m = compute_metrics(rec, skip=0.0)
+    assert m.target == "desired + true valve"
+    assert m.errors["true"].eps_x_mm == pytest.approx(0.2, abs=1e-9)
+    assert m.errors["true"].eps_y_mm == pytest.approx(0.0, abs=1e-9)

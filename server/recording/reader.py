@@ -293,7 +293,7 @@ def list_recordings(directory: str | os.PathLike[str]) -> list[RecordingInfo]:
     Files that are not recordings are skipped.
     """
     d = Path(directory)
-    out = []
+    out: list[RecordingInfo] = []
     if not d.is_dir():
         return out
     for p in sorted(d.glob("*.h5")):
@@ -349,7 +349,9 @@ class ReplayFrameSource:
         origin: float | None = None,
     ) -> None:
         self._own = not isinstance(recording, Recording)
-        self.recording = Recording(recording) if self._own else recording  # type: ignore[arg-type]
+        self.recording: Recording = (
+            recording if isinstance(recording, Recording) else Recording(recording)
+        )
         if speed is not None and not (speed > 0 and np.isfinite(speed)):
             raise ValueError(f"speed must be > 0 or None, got {speed!r}")
         self.speed = speed

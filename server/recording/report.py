@@ -627,7 +627,7 @@ def make_report(
         Modes evaluated (default only ``tracking``).
     """
     own = not isinstance(recording, Recording)
-    rec = Recording(recording) if own else recording  # type: ignore[arg-type]
+    rec = recording if isinstance(recording, Recording) else Recording(recording)
     try:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)

@@ -516,11 +516,11 @@ class SessionRecorder:
         frame_t = _NAN
         frame_exposure = _NAN
         frame_index = -1
+        if frame is not None and hasattr(frame, "index"):
+            row.setdefault("frame_index", int(frame.index))
+            row.setdefault("frame_t_exposure", float(frame.t_exposure))
         if frame is not None and self.frame_every > 0:
             img = getattr(frame, "image", frame)
-            if hasattr(frame, "index"):
-                row.setdefault("frame_index", int(frame.index))
-                row.setdefault("frame_t_exposure", float(frame.t_exposure))
             idx = row.get("frame_index")
             new = idx is None or idx != self._last_frame_index
             if new:
@@ -796,15 +796,16 @@ class SessionRecorder:
             lengths = np.array([len(e[2]) for e in events], dtype=np.int64)
             offsets = off0 + np.concatenate(([0], np.cumsum(lengths)[:-1])).astype(np.int64)
             k = len(events)
-            for name, vals in (
+            ev_cols: tuple[tuple[str, NDArray[Any]], ...] = (
                 ("t", np.array([e[0] for e in events], dtype=float)),
                 ("kind", np.array([e[1] for e in events], dtype="S32")),
                 ("offset", offsets),
                 ("length", lengths),
-            ):
+            )
+            for name, col in ev_cols:
                 d = g[name]
                 d.resize((e0 + k,))
-                d[e0:] = vals
+                d[e0:] = col
             d = g["data"]
             d.resize((off0 + len(blob),))
             if blob:
