@@ -44,7 +44,6 @@ __all__ = [
     "true_geometry",
     "z_plane",
     "stage_setpoint",
-    "play_operator",
 ]
 
 
@@ -76,25 +75,6 @@ def stage_setpoint(model: SheathGeometry, p_z: float) -> float:
     return model.arc_length + model.link_length - float(p_z)
 
 
-def play_operator(
-    tendon: NDArray[np.float64], motor: NDArray[np.float64], width: NDArray[np.float64]
-) -> NDArray[np.float64]:
-    """Backlash (play) operator: the tendon follows the motor only beyond ``+-width/2``.
-
-    Parameters
-    ----------
-    tendon, motor, width : ndarray, same shape
-        Previous tendon angle, current motor angle, play width [rad].
-
-    Returns
-    -------
-    ndarray
-        New tendon angle, ``clip(tendon, motor - width/2, motor + width/2)``.
-    """
-    half = 0.5 * width
-    return np.clip(tendon, motor - half, motor + half)
-
-
 class SimulatedPlant:
     """Physics of the sheath: motors, backlash, crosstalk, mismatch, stage.
 
@@ -110,15 +90,12 @@ class SimulatedPlant:
     Attributes
     ----------
     t : float
-        Simulated time [s] (advanced by :meth:`step`).
-    setpoint : ndarray (3,)
-        Commanded ``[psi_x rad, psi_y rad, z_stage m]``.
-    motor : ndarray (3,)
-        Motor-side positions (what the encoders measure) ``[psi_x, psi_y, z_stage]``.
-    velocity : ndarray (3,)
-        Motor-side velocities.
+        Simulated time [s] (advanced by :meth:`step` / :meth:`run`).
+    setpoint, motor, velocity : ndarray (3,)
+        Commanded, motor-side (encoder) positions and velocities ``[psi_x, psi_y, z_stage]``
+        (read-only copies; set through :meth:`command`, :meth:`reset`, :meth:`hold`).
     tendon : ndarray (2,)
-        Pulley angles after the backlash [rad].
+        Pulley angles after the backlash [rad] (a copy).
     """
 
     def __init__(self, model: SheathGeometry, plant: PlantConfig, limits: LimitsConfig) -> None:
@@ -133,47 +110,99 @@ class SimulatedPlant:
         c = plant.crosstalk
         self._crosstalk = np.array([[1.0, c], [c, 1.0]])
         self.t = 0.0
-        self.setpoint = np.zeros(3)
-        self.motor = np.zeros(3)
-        self.velocity = np.zeros(3)
-        self.tendon = np.zeros(2)
+        # State as Python floats: the substep runs ~20 times per control period, and
+        # scalar arithmetic on 3 joints is several times faster than numpy on 3-vectors.
+        self._vmax_l = [float(v) for v in self._vmax]
+        self._amax_l = [float(v) for v in self._amax]
+        self._half_w = [0.5 * float(w) for w in self._width]
+        self._sp = [0.0, 0.0, 0.0]
+        self._m = [0.0, 0.0, 0.0]
+        self._v = [0.0, 0.0, 0.0]
+        self._t = [0.0, 0.0]
+
+    @property
+    def setpoint(self) -> NDArray[np.float64]:
+        """Commanded ``[psi_x, psi_y, z_stage]`` (a copy)."""
+        return np.array(self._sp)
+
+    @property
+    def motor(self) -> NDArray[np.float64]:
+        """Motor-side positions ``[psi_x, psi_y, z_stage]`` (a copy)."""
+        return np.array(self._m)
+
+    @property
+    def velocity(self) -> NDArray[np.float64]:
+        """Motor-side velocities (a copy)."""
+        return np.array(self._v)
+
+    @property
+    def tendon(self) -> NDArray[np.float64]:
+        """Pulley angles after the backlash [rad] (a copy)."""
+        return np.array(self._t)
+
+    @property
+    def stage_z(self) -> float:
+        """Linear stage position [m]."""
+        return self._m[2]
 
     def reset(self, q: ArrayLike | None = None) -> None:
         """Put motors (and tendons, centred in the play) at ``q`` at rest."""
         q_arr = np.zeros(3) if q is None else _check_q(q)
-        q_arr[2] = float(np.clip(q_arr[2], -self.limits.stage_travel, self.limits.stage_travel))
-        self.setpoint = q_arr.copy()
-        self.motor = q_arr.copy()
-        self.velocity = np.zeros(3)
-        self.tendon = q_arr[:2].copy()
+        travel = self.limits.stage_travel
+        q_arr[2] = min(max(float(q_arr[2]), -travel), travel)
+        self._sp = [float(v) for v in q_arr]
+        self._m = list(self._sp)
+        self._v = [0.0, 0.0, 0.0]
+        self._t = self._sp[:2]
 
     def command(self, q: ArrayLike) -> None:
         """Set the joint setpoint ``[psi_x, psi_y, z_stage]``; the stage is clipped to travel."""
         q_arr = _check_q(q)
         travel = self.limits.stage_travel
-        q_arr[2] = min(max(q_arr[2], -travel), travel)
-        self.setpoint = q_arr
+        self._sp = [float(q_arr[0]), float(q_arr[1]), min(max(float(q_arr[2]), -travel), travel)]
+
+    def hold(self) -> None:
+        """Stop at once where the motors are (drives powered off: gearhead friction)."""
+        self._v = [0.0, 0.0, 0.0]
+        self._sp = list(self._m)
 
     def step(self, dt: float) -> None:
-        """Advance the physics by ``dt`` [s] (one substep; call with a fixed small ``dt``)."""
+        """Advance the physics by one substep ``dt`` [s] (see the module docstring)."""
+        self.run(1, dt)
+
+    def run(self, n: int, dt: float) -> None:
+        """Advance ``n`` substeps of ``dt`` [s] (motor profile, stage end stops, backlash)."""
         if not dt > 0.0:
             raise ValueError(f"dt: must be > 0, got {dt!r}")
-        err = self.setpoint - self.motor
-        abs_err = np.abs(err)
         tau = max(self.cfg.motor_lag, dt)
-        # discrete braking speed: stopping from it with decelerations of a_max dt per
-        # substep covers exactly |e| (v^2 / (2 a) + v dt / 2 = |e|)
-        adt = self._amax * dt
-        brake = adt * (np.sqrt(0.25 + 2.0 * abs_err / (adt * dt)) - 0.5)
-        v_des = np.sign(err) * np.minimum(np.minimum(abs_err / tau, brake), self._vmax)
-        dv = np.clip(v_des - self.velocity, -self._amax * dt, self._amax * dt)
-        self.velocity = np.clip(self.velocity + dv, -self._vmax, self._vmax)
-        self.motor = self.motor + self.velocity * dt
+        sp, m, v, tnd = self._sp, self._m, self._v, self._t
+        vmax, amax, half = self._vmax_l, self._amax_l, self._half_w
         travel = self.limits.stage_travel
-        if abs(self.motor[2]) > travel:  # end stop (setpoints are clipped: round-off only)
-            self.motor[2] = math.copysign(travel, self.motor[2])
-        self.tendon = play_operator(self.tendon, self.motor[:2], self._width)
-        self.t += dt
+        sqrt = math.sqrt
+        for _ in range(n):
+            for i in range(3):
+                e = sp[i] - m[i]
+                ae = abs(e)
+                adt = amax[i] * dt
+                # discrete braking speed: stopping from it with decelerations of a_max dt
+                # per substep covers exactly |e| (v^2 / (2 a) + v dt / 2 = |e|)
+                brake = adt * (sqrt(0.25 + 2.0 * ae / (adt * dt)) - 0.5)
+                vd = min(ae / tau, brake, vmax[i])
+                if e < 0.0:
+                    vd = -vd
+                vi = v[i] + min(max(vd - v[i], -adt), adt)
+                vi = min(max(vi, -vmax[i]), vmax[i])
+                v[i] = vi
+                m[i] += vi * dt
+            if abs(m[2]) > travel:  # end stop (setpoints are clipped: round-off only)
+                m[2] = math.copysign(travel, m[2])
+            for i in range(2):  # play operator (backlash)
+                lo, hi = m[i] - half[i], m[i] + half[i]
+                if tnd[i] < lo:
+                    tnd[i] = lo
+                elif tnd[i] > hi:
+                    tnd[i] = hi
+        self.t += n * dt
 
     @property
     def effective_angles(self) -> NDArray[np.float64]:
@@ -191,12 +220,12 @@ class SimulatedPlant:
     def tip_world(self) -> NDArray[np.float64]:
         """True tip position in the base (probe) frame, stage included [m], shape (3,)."""
         p = self.tip_sheath().copy()
-        p[2] += self.motor[2]
+        p[2] += self._m[2]
         return p
 
     def out_of_plane(self) -> float:
         """Signed distance of the true tip from the image plane, ``p_z + z_s - z_plane`` [m]."""
-        return float(self.tip_sheath()[2] + self.motor[2] - self.z_plane)
+        return float(self.tip_sheath()[2] + self._m[2] - self.z_plane)
 
     def model_tip_of_motor(self) -> NDArray[np.float64]:
         """Tip the *model* predicts from the motor encoders (no backlash/crosstalk/mismatch)."""

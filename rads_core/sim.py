@@ -179,7 +179,7 @@ class SimWorld:
         self._faults: list[_Fault] = []
         self._enabled = False
         self._closed = False
-        self._prev_tendon = self.plant.tendon.copy()
+        self._prev_tendon = self.plant.tendon
         self.stats = {
             "frames_exposed": 0,
             "frames_without_tip": 0,
@@ -199,9 +199,15 @@ class SimWorld:
         now = float(self._now())
         target = int(math.floor((now - self.t0) / self.dt + 1e-9))
         while self._k < target:
-            self._prev_tendon = self.plant.tendon.copy()
-            self.plant.step(self.dt)
-            self._k += 1
+            # run to the next exposure (or the target); keep the tendons of the substep
+            # before it for the tip velocity (motion smear)
+            stop = min(target, self._exposure_substep(self._next_frame))
+            n = stop - self._k
+            if n > 1:
+                self.plant.run(n - 1, self.dt)
+            self._prev_tendon = self.plant.tendon
+            self.plant.run(1, self.dt)
+            self._k = stop
             self._capture_due()
         return now
 
@@ -227,7 +233,7 @@ class SimWorld:
             vel = (tip[:2] - prev[:2]) / self.dt
         else:
             vel = np.zeros(2)
-        oop = float(tip[2] + self.plant.motor[2] - self.plant.z_plane)
+        oop = float(tip[2] + self.plant.stage_z - self.plant.z_plane)
         faults = [f for f in self._faults if f.kind != "drive_disconnect" and f.start <= t_exp < f.end]
         kinds = tuple(f.kind for f in faults)
         params: dict[str, Any] = {}
@@ -379,8 +385,7 @@ class SimWorld:
         except Exception:  # noqa: BLE001 - disable must never raise
             pass
         self._enabled = False
-        self.plant.velocity[:] = 0.0
-        self.plant.setpoint = self.plant.motor.copy()
+        self.plant.hold()
 
     @property
     def enabled(self) -> bool:
@@ -434,13 +439,13 @@ class SimWorld:
         now = self._advance()
         tip_s = self._tip_of_tendon(self.plant.tendon)
         tip_w = tip_s.copy()
-        tip_w[2] += self.plant.motor[2]
+        tip_w[2] += self.plant.stage_z
         return {
             "t": now,
             "tip": tip_w,
             "tip_sheath": tip_s,
             "valve": self.valve_position(now),
-            "stage_z": float(self.plant.motor[2]),
+            "stage_z": self.plant.stage_z,
             "out_of_plane": float(tip_w[2] - self.plant.z_plane),
             "motor": self.plant.motor.copy(),
             "tendon": self.plant.tendon.copy(),

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 
 from rads_core.config import LimitsConfig, PlantConfig
 from rads_core.kinematics import SheathGeometry, input_from_tip, input_to_pulleys, input_to_tip
-from rads_core.plant import SimulatedPlant, play_operator, stage_setpoint, true_geometry, z_plane
+from rads_core.plant import SimulatedPlant, stage_setpoint, true_geometry, z_plane
 
 GEOM = SheathGeometry()
 DT = 0.002
@@ -74,20 +74,25 @@ def test_speed_limit_governs_a_long_move() -> None:
     assert 0.3 < plant.motor[0] <= 0.5 + 1e-12
 
 
-@settings(max_examples=50, deadline=None)
+@settings(max_examples=40, deadline=None)
 @given(
-    motion=st.lists(st.floats(-0.5, 0.5), min_size=1, max_size=40),
+    motion=st.lists(st.floats(-0.5, 0.5), min_size=1, max_size=30),
     width=st.floats(0.0, 0.2),
 )
-def test_play_operator_invariants(motion, width) -> None:
-    w = np.array([width])
-    tendon = np.zeros(1)
+def test_backlash_play_invariants(motion, width) -> None:
+    # fast motors: each setpoint is reached within the 20 substeps
+    cfg = PlantConfig(backlash=(width, 0.0), motor_speed_max=1000.0, motor_accel_max=1e5, motor_lag=0.0)
+    plant = SimulatedPlant(GEOM, cfg, LimitsConfig())
     for m in motion:
-        new = play_operator(tendon, np.array([m]), w)
-        assert abs(new[0] - m) <= width / 2 + 1e-15
-        if abs(tendon[0] - m) <= width / 2:
-            assert new[0] == tendon[0]  # inside the dead band nothing moves
-        tendon = new
+        before, start = plant.tendon[0], plant.motor[0]
+        plant.command(np.array([m, 0.0, 0.0]))
+        plant.run(20, DT)
+        assert plant.motor[0] == pytest.approx(m, abs=1e-9)
+        assert abs(plant.tendon[0] - plant.motor[0]) <= width / 2 + 1e-12
+        if max(abs(before - start), abs(before - m)) <= width / 2 - 1e-6:
+            # the motor moved inside the dead band around the tendon: nothing moved
+            assert plant.tendon[0] == before
+        assert plant.tendon[1] == plant.motor[1]  # zero play on y
 
 
 def test_backlash_dead_band_on_reversal() -> None:
