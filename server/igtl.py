@@ -60,6 +60,7 @@ __all__ = [
     "IgtlFrameSource",
     "image_to_probe_mm",
     "tip_to_probe",
+    "attach_igtl",
 ]
 
 
@@ -341,6 +342,37 @@ class IgtlBridge:
         if self._thread.is_alive():
             self._thread.join(timeout=2.0)
         self._server.stop()
+
+
+def attach_igtl(cfg: Any, service: Any, *, host: str | None = None) -> IgtlBridge | None:
+    """Start the bridge if ``[igtl] enabled`` and publish every cycle of ``service``.
+
+    Parameters
+    ----------
+    cfg : RadsConfig
+        ``[igtl]`` (enabled, port, device names), ``[ultrasound]``, ``[geometry]``.
+    service : server.loop.ControlService
+        Gets :meth:`IgtlBridge.publish_snapshot` as a listener (called from the loop thread;
+        it only fills the newest-only slot).
+    host : str, optional
+        Bind address (default ``[server] host``).
+
+    Returns
+    -------
+    IgtlBridge or None
+        None when disabled; otherwise close it on shutdown.
+
+    Raises
+    ------
+    IgtlError
+        The port is taken.
+    """
+    if not cfg.igtl.enabled:
+        return None
+    bridge = IgtlBridge(cfg.igtl, cfg.ultrasound, SheathGeometry.from_config(cfg.geometry),
+                        host=cfg.server.host if host is None else host)
+    service.add_listener(bridge.publish_snapshot)
+    return bridge
 
 
 # ------------------------------------------------------------------------------ PLUS input

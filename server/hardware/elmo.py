@@ -316,6 +316,8 @@ class ElmoDrive:
         self._char_time = 10.0 / float(baud)  # 8N1: 10 bits per character
         self.transactions = 0
         self.retried = 0
+        self.bytes_out = 0
+        self.bytes_in = 0
 
     @classmethod
     def open(
@@ -372,6 +374,7 @@ class ElmoDrive:
         out = (command + ";").encode("ascii")
         port = self._port
         self.transactions += 1
+        self.bytes_out += len(out)
         try:
             port.reset_input_buffer()
             port.write(out)
@@ -397,6 +400,7 @@ class ElmoDrive:
                 raise ElmoProtocolError(self.name, command, f"wrong echo {bytes(buf[:len(out)])!r}, expected {out!r}")
             del buf[: len(out)]
         end = self._read_until(buf, b";?", deadline, command, "reply")
+        self.bytes_in += (len(out) if self.echo else 0) + end + 1
         raw = bytes(buf[:end])
         is_error = buf[end : end + 1] == b"?"
         try:
