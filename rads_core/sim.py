@@ -130,7 +130,7 @@ class _Exposure:
     position: NDArray[np.float64] | None
     faults: tuple[str, ...]
     params: dict[str, Any]
-    frozen_from: int | None
+    frozen_from: _Exposure | None
 
 
 @dataclass
@@ -173,7 +173,8 @@ class SimWorld:
         self._k = 0  # substeps integrated
         self._next_frame = 0
         # Frames waiting for / past their arrival: keep enough for the longest delay spike.
-        self._exposures: deque[_Exposure] = deque(maxlen=1000)
+        self._exposures: deque[_Exposure] = deque()
+        self._last_unfrozen: _Exposure | None = None
         self._renderer: UltrasoundRenderer | None = None
         self._delivered: SimFrame | None = None
         self._faults: list[_Fault] = []
@@ -252,8 +253,7 @@ class SimWorld:
                 position = tip[:2] + noise * (self.cfg.plant.position_noise / math.sqrt(vis))
         frozen_from = None
         if "frozen" in kinds:
-            prior = [e for e in self._exposures if "frozen" not in e.faults]
-            frozen_from = prior[-1].index if prior else None
+            frozen_from = self._last_unfrozen
         self._exposures.append(
             _Exposure(
                 index=n,
@@ -269,6 +269,10 @@ class SimWorld:
                 frozen_from=frozen_from,
             )
         )
+        if "frozen" not in kinds:
+            self._last_unfrozen = self._exposures[-1]
+        if len(self._exposures) > 1000:  # nobody fetches frames: keep memory bounded
+            self._exposures.popleft()
         self.stats["frames_exposed"] += 1
         if dropped or (not self.cfg.plant.use_images and position is None):
             self.stats["frames_without_tip"] += 1
@@ -284,22 +288,16 @@ class SimWorld:
                     best = e
         if best is None:
             return self._delivered
+        # Older exposures can never be the newest again: drop them (keeps the scan short).
+        while self._exposures and self._exposures[0].index <= best.index:
+            self._exposures.popleft()
         if self._delivered is not None and self._delivered.index >= best.index:
             return self._delivered
         self._delivered = self._make_frame(best)
         return self._delivered
 
-    def _find(self, index: int) -> _Exposure | None:
-        for e in self._exposures:
-            if e.index == index:
-                return e
-        return None
-
     def _make_frame(self, e: _Exposure) -> SimFrame:
-        content = e
-        if e.frozen_from is not None:
-            src = self._find(e.frozen_from)
-            content = src if src is not None else e
+        content = e if e.frozen_from is None else e.frozen_from
         kinds = set(e.faults)
         blanked = kinds & {"blank", "saturated", "noise"}
         position = content.position
