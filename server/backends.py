@@ -187,8 +187,19 @@ def build_serial_backend(cfg: RadsConfig, clock: Clock, seed: int | None = None)
 
 def open_frame_device(cfg: RadsConfig, clock: Clock) -> FrameSource:
     """The live frame source named by ``[hardware] capture_device`` (see
-    :func:`build_serial_backend`)."""
+    :func:`build_serial_backend`), wrapped in a :class:`server.hardware.stall.StallGuard`.
+
+    A device that cannot be opened, or delivers no first frame within
+    :data:`CAPTURE_OPEN_TIMEOUT`, raises at once; one that stops delivering for
+    ``2 * [supervisor] frame_timeout`` (the supervisor holds after one ``frame_timeout``)
+    makes ``latest()`` raise :class:`server.hardware.stall.FrameStall`, which the loop turns
+    into its fault state.
+    """
+    from server.hardware.stall import StallGuard
+
     device = cfg.hardware.capture_device
+    stall = 2.0 * cfg.supervisor.frame_timeout
+    source: FrameSource
     if device.startswith("igtl://"):
         from server.igtl import IgtlFrameSource
 
@@ -196,10 +207,24 @@ def open_frame_device(cfg: RadsConfig, clock: Clock) -> FrameSource:
         host, _, port = hostport.rpartition(":")
         if not host or not port.isdigit():
             raise ValueError(f"hardware.capture_device: expected igtl://HOST:PORT, got {device!r}")
-        return IgtlFrameSource(host, int(port), device=cfg.igtl.image_device, clock=clock.now)
-    from server import capture  # engineer B's live OpenCV capture
+        source = IgtlFrameSource(host, int(port), device=cfg.igtl.image_device, clock=clock.now)
+        name = f"OpenIGTLink image source {device} ({cfg.igtl.image_device})"
+    else:
+        from server.capture import capture_from_config  # engineer B's live OpenCV capture
 
-    return capture.open_capture(cfg, clock=clock.now)  # type: ignore[attr-defined]
+        source = capture_from_config(cfg.hardware, cfg.ultrasound, clock=clock.now,
+                                     stall_timeout=stall, open_timeout=CAPTURE_OPEN_TIMEOUT)
+        if source.latest() is None:
+            source.close()
+            raise RuntimeError(
+                f"capture device {device!r} opened but delivered no frame within {CAPTURE_OPEN_TIMEOUT:g} s"
+            )
+        name = f"capture device {device!r}"
+    return StallGuard(source, name, stall, clock.now)
+
+
+#: Seconds the serial backend waits at start for the grabber's first frame.
+CAPTURE_OPEN_TIMEOUT = 2.0
 
 
 BUILDERS["fake-serial"] = build_fake_serial_backend

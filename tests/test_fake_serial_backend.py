@@ -217,3 +217,77 @@ def test_serial_backend_missing_frame_device_closes_the_drives(cfg: RadsConfig, 
 
 def test_drive_fault_is_a_drivefault_for_the_loop() -> None:
     assert issubclass(ActuatorFault, DriveFault)
+
+
+def _write_video(path: str, n: int, size: tuple[int, int] = (160, 120)) -> None:
+    import cv2
+
+    writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"MJPG"), 25.0, size)
+    assert writer.isOpened()
+    for k in range(n):
+        img = np.full((size[1], size[0], 3), 40 + 4 * k, np.uint8)
+        writer.write(img)
+    writer.release()
+
+
+def test_serial_backend_with_opencv_capture_and_stall_fault(cfg: RadsConfig, pty_drives: list[FakeElmoDrive],
+                                                           tmp_path) -> None:
+    """A video file as the capture device: frames arrive resized to [ultrasound]; when the
+    stream stops, latest() raises FrameStall (the loop's fault), it does not hang."""
+    from server.hardware.stall import FrameStall
+
+    video = str(tmp_path / "grab.avi")
+    _write_video(video, 10)
+    scfg = replace(_serial_cfg(cfg, pty_drives, video), supervisor={"frame_timeout": 0.05})
+    backend = build_serial_backend(scfg, MonotonicClock())
+    try:
+        frame = backend.frames.latest()
+        assert frame is not None
+        assert frame.image.shape == (cfg.ultrasound.height_px, cfg.ultrasound.width_px)
+        deadline = time.monotonic() + 20.0
+        with pytest.raises(FrameStall, match=f"capture device '{video}' stalled: no new frame"):
+            while time.monotonic() < deadline:
+                backend.frames.latest()
+                time.sleep(0.01)
+    finally:
+        backend.close()
+
+
+def test_serial_backend_missing_capture_device_is_a_clear_error(cfg: RadsConfig, pty_drives: list[FakeElmoDrive],
+                                                               tmp_path) -> None:
+    from server.capture import CaptureError
+
+    scfg = _serial_cfg(cfg, pty_drives, str(tmp_path / "no-such-grabber.avi"))
+    with pytest.raises(CaptureError, match="no-such-grabber"):
+        build_serial_backend(scfg, MonotonicClock())
+    assert pty_drives[1].log[-1] == "MO=0"
+
+
+def test_stall_guard_raises_only_after_the_timeout() -> None:
+    from rads_core.hardware import Frame
+    from server.hardware.stall import FrameStall, StallGuard
+
+    class Source:
+        frame: Frame | None = None
+        error = "read failed"
+
+        def latest(self) -> Frame | None:
+            return self.frame
+
+        def close(self) -> None:
+            pass
+
+    t = [0.0]
+    src = Source()
+    guard = StallGuard(src, "grabber", 1.0, lambda: t[0])
+    assert isinstance(guard, FrameSource)
+    t[0] = 0.9
+    assert guard.latest() is None
+    src.frame = Frame(np.zeros((2, 2), np.uint8), 0.9, 0)
+    t[0] = 1.5
+    assert guard.latest() is src.frame  # a new frame resets the timer
+    t[0] = 2.4
+    assert guard.latest() is src.frame
+    t[0] = 2.6
+    with pytest.raises(FrameStall, match=r"grabber stalled: no new frame for 1\.10 s \(limit 1 s\); last error: read failed"):
+        guard.latest()
