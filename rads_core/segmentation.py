@@ -99,6 +99,8 @@ class Detection:
         Whether the result came from the search window (False: full frame).
     edge_points : int
         Number of Canny edge points in the searched region.
+    ransac_px : tuple of 3 float or None
+        The best RANSAC circle ``(x, y, r)`` [px] before the least-squares refinement.
     """
 
     found: bool
@@ -113,6 +115,7 @@ class Detection:
     reason: str = ""
     window: bool = False
     edge_points: int = 0
+    ransac_px: tuple[float, float, float] | None = None
 
 
 def as_gray_u8(image: ArrayLike) -> NDArray[np.uint8]:
@@ -330,10 +333,12 @@ def _ransac(
     cx, cy, r = cx[ok], cy[ok], r[ok]
     # cost C(m_c, x_c) only against the points of the block that can hold the circle
     g0, k0, g1, k1 = grid.segments(cx, cy)
-    spx = spts[:, 0].astype(np.float32)
-    spy = spts[:, 1].astype(np.float32)
-    snorm = grid.normals
-    tol32 = np.float32(tol)
+    pt4 = np.empty((m, 4), np.float32)  # x, y, gradient direction (unit) per sorted point
+    pt4[:, :2] = spts
+    pt4[:, 2:] = grid.normals
+    lo2 = np.maximum(r - tol, 0.0) ** 2
+    hi2 = (r + tol) ** 2
+    cand4 = np.column_stack([cx, cy, lo2, hi2]).astype(np.float32)
     bins = cfg.coverage_bins
     cos_max = np.float32(math.cos(cfg.max_normal_angle))
     c = cx.shape[0]
@@ -344,6 +349,8 @@ def _ransac(
         csum, np.arange(1, int(csum[-1]) // _CHUNK_ELEMENTS + 1) * _CHUNK_ELEMENTS, side="right"
     )
     bounds = np.unique(np.concatenate([[0], cuts, [c]]))
+    seg_len = np.column_stack([k0, k1]).ravel()  # two index ranges per candidate
+    seg_start = np.column_stack([g0, g1]).ravel()
     best_j, best_k, best_cov = -1, -1, 0.0
     for s_, e_ in zip(bounds[:-1], bounds[1:], strict=True):
         s, e = int(s_), int(e_)
@@ -352,19 +359,25 @@ def _ransac(
         total = int(kc.sum())
         if total == 0:
             continue
-        cand = np.repeat(np.arange(ncand), kc)
-        j = np.arange(total) - np.repeat(np.cumsum(kc) - kc, kc)
-        k0c = k0[s:e][cand]
-        pidx = np.where(j < k0c, g0[s:e][cand] + j, g1[s:e][cand] + j - k0c)
-        dxm = spx[pidx] - cx[s:e].astype(np.float32)[cand]
-        dym = spy[pidx] - cy[s:e].astype(np.float32)[cand]
-        dist = np.sqrt(dxm * dxm + dym * dym)
+        lens = seg_len[2 * s : 2 * e]
+        # concatenation of the ranges [start, start + len): one repeat and one subtraction
+        shift = np.repeat(np.cumsum(lens) - lens - seg_start[2 * s : 2 * e], lens)
+        pidx = np.arange(total, dtype=np.int64) - shift
+        cand = np.repeat(np.arange(ncand, dtype=np.int64), kc)
+        pp = np.take(pt4, pidx, axis=0)  # np.take: far faster than fancy indexing on rows
+        cc = np.take(cand4[s:e], cand, axis=0)
+        dxm = pp[:, 0] - cc[:, 0]
+        dym = pp[:, 1] - cc[:, 1]
+        d2 = dxm * dxm + dym * dym
+        near = (d2 >= cc[:, 2]) & (d2 <= cc[:, 3])
+        sel_n = np.flatnonzero(near)
+        ci, ddx, ddy = np.take(cand, sel_n), np.take(dxm, sel_n), np.take(dym, sel_n)
+        pn = np.take(pp, sel_n, axis=0)
+        dist = np.sqrt(np.take(d2, sel_n))
         ccr = r[s:e].astype(np.float32)
-        near = np.abs(dist - ccr[cand]) <= tol32
-        ci, ddx, ddy, pidx, dist = cand[near], dxm[near], dym[near], pidx[near], dist[near]
         # edge gradient along the circle normal; one sign per circle (all inliers on the
         # outer wall edge, gradient toward the centre, or all on the inner edge)
-        dot = snorm[pidx, 0] * ddx + snorm[pidx, 1] * ddy
+        dot = pn[:, 2] * ddx + pn[:, 3] * ddy
         keep = np.abs(dot) >= cos_max * dist
         ci, ddx, ddy = ci[keep], ddx[keep], ddy[keep]
         sgn = (dot[keep] > 0).astype(np.int64)  # 1: gradient away from the centre
@@ -581,15 +594,21 @@ def segment_tip(
             continue
         # refinement on the inliers among all edge points of the region
         cx, cy, r = model
+        reach = r * 1.25 + seg_cfg.inlier_tolerance_px + 3.0  # refits move the circle little
+        near_box = np.flatnonzero(
+            (np.abs(all_pts[:, 0] - cx) <= reach) & (np.abs(all_pts[:, 1] - cy) <= reach)
+        )
+        cand_pts = np.take(all_pts, near_box, axis=0)
+        cand_nrm = np.take(normals, near_box, axis=0)
         for _ in range(seg_cfg.refine_iterations):
-            inl = all_pts[_inlier_mask(all_pts, normals, cx, cy, r, seg_cfg)]
+            inl = cand_pts[_inlier_mask(cand_pts, cand_nrm, cx, cy, r, seg_cfg)]
             if inl.shape[0] < 3:
                 break
             ncx, ncy, nr = fit_circle(inl, (cx, cy, r), iterations=4)
             if not math.isfinite(ncx):
                 break
             cx, cy, r = ncx, ncy, nr
-        inl = all_pts[_inlier_mask(all_pts, normals, cx, cy, r, seg_cfg)]
+        inl = all_pts[_inlier_mask(all_pts, normals, cx, cy, r, seg_cfg)]  # final: all points
         cov = _coverage(inl, cx, cy, seg_cfg.coverage_bins)
         timings["refine"] += time.perf_counter() - t3
         if not (r_lo <= r <= r_hi):
@@ -605,7 +624,7 @@ def segment_tip(
             Detection(
                 True, x_px=cx, y_px=cy, radius_px=r, x_m=float(xy[0]), y_m=float(xy[1]),
                 inliers=int(inl.shape[0]), confidence=conf, reason="", window=is_window,
-                edge_points=n_edges,
+                edge_points=n_edges, ransac_px=model,
             )
         )
     return done(last)
