@@ -162,7 +162,7 @@ class _Handler(socketserver.BaseRequestHandler):
                 srv.outgoing_messages.clear()
 
 
-class IgtlServer(pyigtl.OpenIGTLinkServer):  # type: ignore[misc]
+class IgtlServer(pyigtl.OpenIGTLinkServer):
     """pyigtl's server without signal handlers, free-port capable, EOF-safe.
 
     Parameters

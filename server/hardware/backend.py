@@ -24,6 +24,7 @@ cause; further ``servo_jp`` calls raise until a successful :meth:`ElmoActuators.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -262,7 +263,7 @@ class ElmoActuators:
 
         try:
             counts = self._parallel([
-                (lambda d=d, s=s: setup(d, s)) for d, s in zip(self._drives, self.specs, strict=True)
+                functools.partial(setup, d, s) for d, s in zip(self._drives, self.specs, strict=True)
             ])
         except DriveFault as exc:
             raise self._trip(exc, "enable") from exc
@@ -309,7 +310,7 @@ class ElmoActuators:
                 self._last_counts[i] = counts[i]
 
         try:
-            self._parallel([(lambda i=i: send(i)) for i in range(3)])
+            self._parallel([functools.partial(send, i) for i in range(3)])
         except DriveFault as exc:
             raise self._trip(exc, "servo_jp") from exc
 
@@ -341,7 +342,7 @@ class ElmoActuators:
             return drive.position()
 
         try:
-            counts = self._parallel([(lambda i=i: read(i)) for i in range(3)])
+            counts = self._parallel([functools.partial(read, i) for i in range(3)])
         except DriveFault as exc:
             raise self._trip(exc, "measured_jp") from exc
         self._q_measured = np.array([s.scale.from_counts(c) for s, c in zip(self.specs, counts, strict=True)])
