@@ -449,15 +449,18 @@ def format_table(results: list[ExperimentResult]) -> str:
     if results:
         r0 = results[0]
         lines.append("")
-        lines.append(
-            f"simulation, {'images + segmentation' if r0.images else 'noisy positions (no images)'}; "
-            f"first {r0.skip:g} s ({int(round(r0.skip / r0.period))} cycles) skipped; "
-            f"duration {r0.duration:g} s; seeds {r0.seed}..{r0.seed + r0.repetitions - 1}"
-        )
-        seen = []
+        seen: list[str] = []
+        durations: list[str] = []
         for r in results:
             if r.case not in seen:
                 seen.append(r.case)
+                durations.append(f"{r.case} {r.duration:.1f} s")
+        lines.append(
+            f"simulation, {'images + segmentation' if r0.images else 'noisy positions (no images)'}; "
+            f"first {r0.skip:g} s ({int(round(r0.skip / r0.period))} cycles) skipped; "
+            f"duration {', '.join(durations)}; seeds {r0.seed}..{r0.seed + r0.repetitions - 1}; "
+            "errors against the true tip and the measured (segmented) tip"
+        )
         lines.append("paper (hardware): " + ", ".join(
             f"{c} {PAPER[c][0]:.2f} ± {PAPER[c][1]:.2f} mm" for c in seen))
     return "\n".join(lines)
