@@ -412,3 +412,26 @@ def test_open_session_recorder_follows_the_config(tmp_path: Path) -> None:
         assert f["frames/images"][0].tolist() == np.ones((4, 4)).tolist()
     with pytest.raises(RecordingError, match="flush_interval"):
         SessionRecorder(tmp_path / "x.h5", flush_interval=2.0)
+
+
+def test_first_frames_arriving_after_the_first_flush_set_the_frame_shape(tmp_path: Path) -> None:
+    rec = SessionRecorder(tmp_path / "late.h5", flush_interval=0.02, queue_size=100)
+    try:
+        for k in range(5):
+            rec.record({"t": 0.04 * k})  # no frames yet (e.g. the grabber is still starting)
+        for _ in range(500):  # bounded wait for the first flush (SWMR on, provisional shape)
+            if rec.stats.rows == 5:
+                break
+            threading.Event().wait(0.01)
+        assert rec.stats.rows == 5
+        with Recording(tmp_path / "late.h5") as r:
+            assert r.frame_shape == (480, 640)  # provisional: the configured image size
+        for k in range(5, 8):
+            rec.record({"t": 0.04 * k}, np.full((30, 50), k, np.uint8))
+    finally:
+        stats = rec.close()
+    assert stats.rejected_frames == 0 and stats.error is None
+    with Recording(tmp_path / "late.h5") as r:
+        assert r.frame_shape == (30, 50) and r.n_frames == 3 and r.n_cycles == 8
+        assert [int(r.frame(i)[0, 0]) for i in range(3)] == [5, 6, 7]
+        assert r.frame_table("row").tolist() == [5, 6, 7]

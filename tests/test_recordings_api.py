@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import threading
 import zipfile
 from pathlib import Path
 
@@ -100,3 +101,28 @@ def test_report_html_zip_and_files(client: TestClient, tmp_path: Path) -> None:
     assert m["errors"]["true"]["eps_x_mm"] == pytest.approx(1.0)
     assert client.get("/api/recordings/rads-a/report/..%2F..%2Fsecret.h5").status_code == 404
     assert client.get("/api/recordings/rads-a/report?format=pdf").status_code == 422
+
+
+def test_a_recording_in_progress_is_listed_and_downloadable(tmp_path: Path) -> None:
+    rec_dir = tmp_path / "live"
+    rec = SessionRecorder(rec_dir / "live.h5", flush_interval=0.05, queue_size=100)
+    try:
+        for k in range(20):
+            rec.record({"t": 0.04 * k, "cycle": k})
+        for _ in range(400):  # wait for the first flush (bounded; no timing assertion)
+            if rec.stats.rows == 20:
+                break
+            threading.Event().wait(0.01)
+        assert rec.stats.rows == 20
+        app = FastAPI()
+        app.include_router(make_router(rec_dir))
+        client = TestClient(app)
+        items = client.get("/api/recordings").json()
+        assert [(i["id"], i["cycles"], i["complete"]) for i in items] == [("live", 20, False)]
+        r = client.get("/api/recordings/live")
+        assert r.status_code == 200 and len(r.content) > 0
+        rec.record({"t": 0.8, "cycle": 20})
+    finally:
+        rec.close()
+    items = TestClient(app).get("/api/recordings").json()
+    assert [(i["cycles"], i["complete"]) for i in items] == [(21, True)]

@@ -769,6 +769,8 @@ class SessionRecorder:
                 d[n0:] = col
         images = [(i, p) for i, p in enumerate(pending) if p.image is not None]
         m0 = self._frames
+        if images and f["frames/images"].shape[1:] != images[0][1].image.shape:  # type: ignore[union-attr]
+            f = self._reshape_frames(images[0][1].image.shape)  # type: ignore[union-attr]
         if images:
             g = f["frames"]
             di = g["images"]
@@ -829,6 +831,24 @@ class SessionRecorder:
             self._events = e0 + len(events)
             self._bad_values += bad
             self._flushes += 1
+
+    def _reshape_frames(self, shape: tuple[int, ...]) -> h5py.File:
+        """Re-create the still empty frames dataset for the first frame's shape.
+
+        The dataset is made with the configured image size when SWMR starts (before any
+        frame may have arrived); new datasets cannot be made in SWMR mode, so the file is
+        closed, reopened, changed and put back into SWMR mode (the reopen takes
+        milliseconds; everything before it is already flushed).
+        """
+        if self._frames != 0:
+            raise RecordingError(f"frame shape changed to {shape} after {self._frames} frames")
+        self._file.close()
+        f = h5py.File(self.path, "r+", libver="latest")
+        del f["frames"]
+        self._make_frames(f, (int(shape[0]), int(shape[1])))
+        f.swmr_mode = True
+        self._file = f
+        return f
 
     def _finish(self) -> None:
         try:
