@@ -220,10 +220,12 @@ _op = st.tuples(
     ops=st.lists(_op, min_size=1, max_size=40),
     param=st.sampled_from(["curvature", "arc"]),
     meas_std=st.floats(1e-5, 1e-3),
+    straight=st.booleans(),
 )
-def test_covariance_stays_spd_under_random_sequences(ops, param, meas_std) -> None:
+def test_covariance_stays_spd_under_random_sequences(ops, param, meas_std, straight) -> None:
     cfg = EkfConfig(measurement_std=meas_std, history_frames=10)
-    u0 = np.array([0.0, 5.0]) if param == "arc" else np.zeros(2)
+    # arc at kappa = 0 is the singular start (phi unobservable)
+    u0 = np.zeros(2) if straight else np.array([0.4, 5.0])
     ekf = DelayedEkf(cfg, GEOM, T, param, u0=u0)
     assert _spd(ekf.estimate().cov)
     for kind, v1, v2, lag in ops:

@@ -268,3 +268,15 @@ def test_inject_rejects_bad_requests() -> None:
     assert world.active_faults() == ["blank"]
     world.clear(fid)
     assert world.active_faults() == []
+
+
+def test_time_origin_is_the_clock_at_construction() -> None:
+    cfg = replace(RadsConfig(), plant={"use_images": False})
+    clock = Clock(1000.0)  # e.g. a monotonic clock
+    world = SimWorld(cfg, clock, seed=0)
+    clock.t = 1000.5
+    f = world.latest()
+    assert f is not None and f.t_exposure == pytest.approx(1000.0 + f.index * world.frame_period)
+    assert 1000.5 - f.t_exposure >= cfg.ultrasound.delay - 1e-9
+    assert world.last_beat() == pytest.approx(1000.0)
+    assert world.truth()["t"] == 1000.5
