@@ -42,6 +42,7 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import cv2
 import numpy as np
@@ -228,17 +229,37 @@ def fit_circle(
         res = dist - rr
         sab = float(ca @ cb)
         sa, sb = float(ca.sum()), float(cb.sum())
-        jtj = np.array([[float(ca @ ca), sab, sa], [sab, float(cb @ cb), sb], [sa, sb, m]])
-        rhs = np.array([float(ca @ res), float(cb @ res), float(res.sum())])
-        if abs(float(np.linalg.det(jtj))) < 1e-12:
+        jtj = [[float(ca @ ca), sab, sa], [sab, float(cb @ cb), sb], [sa, sb, m]]
+        step = _solve3(jtj, [float(ca @ res), float(cb @ res), float(res.sum())])
+        if step is None:
             break
-        step = np.linalg.solve(jtj, rhs)
         cu, cv, rr = cu + step[0], cv + step[1], rr + step[2]
-        if float(np.abs(step).max()) < 1e-4:
+        if max(abs(step[0]), abs(step[1]), abs(step[2])) < 1e-4:
             break
     if not (math.isfinite(cu) and math.isfinite(cv) and math.isfinite(rr)):
         return math.nan, math.nan, math.nan
     return float(cu + mx), float(cv + my), float(abs(rr))
+
+
+def _clamp(a: NDArray[Any], lo: int, hi: int) -> NDArray[Any]:
+    """``np.clip`` without its Python-level overhead (small arrays, hot path)."""
+    return np.minimum(np.maximum(a, lo), hi)
+
+
+def _solve3(a: list[list[float]], b: list[float]) -> tuple[float, float, float] | None:
+    """Solve a 3 x 3 linear system by Cramer's rule (None when singular)."""
+    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = a
+    c0 = a11 * a22 - a12 * a21
+    c1 = a12 * a20 - a10 * a22
+    c2 = a10 * a21 - a11 * a20
+    det = a00 * c0 + a01 * c1 + a02 * c2
+    if not abs(det) > 1e-12:
+        return None
+    b0, b1, b2 = b
+    x0 = (b0 * c0 + a01 * (a12 * b2 - b1 * a22) + a02 * (b1 * a21 - a11 * b2)) / det
+    x1 = (a00 * (b1 * a22 - a12 * b2) + b0 * c1 + a02 * (a10 * b2 - b1 * a20)) / det
+    x2 = (a00 * (a11 * b2 - b1 * a21) + a01 * (b1 * a20 - a10 * b2) + b0 * c2) / det
+    return x0, x1, x2
 
 
 class _Grid:
@@ -277,13 +298,13 @@ class _Grid:
         cy = np.floor(fy)
         c1 = cx.astype(np.int64) - self.gx0 - 1 + (fx - cx >= 0.5)
         r1 = cy.astype(np.int64) - self.gy0 - 1 + (fy - cy >= 0.5)
-        lo_c = np.clip(c1, 0, self.ncols - 1)
-        hi_c = np.clip(c1 + 1, 0, self.ncols - 1)
+        lo_c = _clamp(c1, 0, self.ncols - 1)
+        hi_c = _clamp(c1 + 1, 0, self.ncols - 1)
         col_ok = (c1 + 1 >= 0) & (c1 < self.ncols)
         out = []
         for rr in (r1, r1 + 1):
             valid = (rr >= 0) & (rr < self.nrows) & col_ok
-            rc = np.clip(rr, 0, self.nrows - 1) * self.ncols
+            rc = _clamp(rr, 0, self.nrows - 1) * self.ncols
             st = self.starts[rc + lo_c]
             out.append(st)
             out.append(np.where(valid, self.ends[rc + hi_c] - st, 0))
@@ -308,14 +329,14 @@ def _ransac(
     spts = grid.pts
     # (I) hypotheses: n triples at once
     ia = rng.integers(0, m, size=n)
-    p1 = spts[ia]
+    p1 = np.take(spts, ia, axis=0)
     if cfg.sampling == "local":
         s0, n0, s1, n1 = grid.segments(p1[:, 0], p1[:, 1])
         total = np.maximum(n0 + n1, 1)
         draws = []
         for _ in range(2):
             u = np.floor(rng.random(n) * total).astype(np.int64)
-            draws.append(spts[np.clip(np.where(u < n0, s0 + u, s1 + u - n0), 0, m - 1)])
+            draws.append(np.take(spts, _clamp(np.where(u < n0, s0 + u, s1 + u - n0), 0, m - 1), axis=0))
         p2, p3 = draws
     else:
         idx = rng.integers(0, m, size=(2, n))
@@ -410,8 +431,8 @@ def _edge_normals(
     """Unit intensity-gradient directions at edge pixels (central differences), shape (m, 2)."""
     hh, ww = blurred.shape
     b = blurred.astype(np.int16)
-    xl, xr = np.clip(xs - 1, 0, ww - 1), np.clip(xs + 1, 0, ww - 1)
-    yu, yd = np.clip(ys - 1, 0, hh - 1), np.clip(ys + 1, 0, hh - 1)
+    xl, xr = _clamp(xs - 1, 0, ww - 1), _clamp(xs + 1, 0, ww - 1)
+    yu, yd = _clamp(ys - 1, 0, hh - 1), _clamp(ys + 1, 0, hh - 1)
     gx = (b[ys, xr] - b[ys, xl]).astype(np.float32)
     gy = (b[yd, xs] - b[yu, xs]).astype(np.float32)
     norm = np.sqrt(gx * gx + gy * gy)
@@ -619,7 +640,7 @@ def segment_tip(
             last = Detection(False, reason="no consensus", edge_points=n_edges)
             continue
         xy = m_from_px(us_cfg, np.array([cx, cy]))
-        conf = float(np.clip(cov * min(1.0, inl.shape[0] / (math.pi * r)), 0.0, 1.0))
+        conf = min(1.0, max(0.0, cov * min(1.0, inl.shape[0] / (math.pi * r))))
         return done(
             Detection(
                 True, x_px=cx, y_px=cy, radius_px=r, x_m=float(xy[0]), y_m=float(xy[1]),
