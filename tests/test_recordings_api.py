@@ -14,7 +14,7 @@ from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
 from server.api.recordings_routes import make_router
-from server.recording import SessionRecorder
+from server.recording import Recording, SessionRecorder
 
 
 def _write(path: Path, n: int) -> None:
@@ -121,7 +121,15 @@ def test_a_recording_in_progress_is_listed_and_downloadable(tmp_path: Path) -> N
         assert [(i["id"], i["cycles"], i["complete"]) for i in items] == [("live", 20, False)]
         r = client.get("/api/recordings/live")
         assert r.status_code == 200 and len(r.content) > 0
-        rec.record({"t": 0.8, "cycle": 20})
+        with Recording(rec_dir / "live.h5") as live:
+            assert live.n_cycles == 20
+            rec.record({"t": 0.8, "cycle": 20})
+            for _ in range(400):
+                if rec.stats.rows == 21:
+                    break
+                threading.Event().wait(0.01)
+            live.refresh()
+            assert live.n_cycles == 21 and live.field("cycle")[-1] == 20
     finally:
         rec.close()
     items = TestClient(app).get("/api/recordings").json()

@@ -268,6 +268,19 @@ class Recording:
                     seen.append(v)
         return seen
 
+    def refresh(self) -> None:
+        """See rows/frames appended since opening (a recording still being written).
+
+        Calls HDF5 SWMR ``refresh()`` on every dataset and drops the cached columns.
+        """
+        self._cache.clear()
+        if self._f.swmr_mode:
+            def visit(_name: str, obj: Any) -> None:
+                if isinstance(obj, h5py.Dataset):
+                    obj.refresh()
+
+            self._f.visititems(visit)
+
     def info(self) -> RecordingInfo:
         """Summary for listings."""
         return RecordingInfo(
