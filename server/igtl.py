@@ -344,7 +344,7 @@ class IgtlBridge:
         self._server.stop()
 
 
-def attach_igtl(cfg: Any, service: Any, *, host: str | None = None) -> IgtlBridge | None:
+def attach_igtl(cfg: Any, service: Any, *, host: str | None = None, port: int | None = None) -> IgtlBridge | None:
     """Start the bridge if ``[igtl] enabled`` and publish every cycle of ``service``.
 
     Parameters
@@ -356,6 +356,8 @@ def attach_igtl(cfg: Any, service: Any, *, host: str | None = None) -> IgtlBridg
         it only fills the newest-only slot).
     host : str, optional
         Bind address (default ``[server] host``).
+    port : int, optional
+        Override ``[igtl] port`` (0: a free port).
 
     Returns
     -------
@@ -370,7 +372,7 @@ def attach_igtl(cfg: Any, service: Any, *, host: str | None = None) -> IgtlBridg
     if not cfg.igtl.enabled:
         return None
     bridge = IgtlBridge(cfg.igtl, cfg.ultrasound, SheathGeometry.from_config(cfg.geometry),
-                        host=cfg.server.host if host is None else host)
+                        host=cfg.server.host if host is None else host, port=port)
     service.add_listener(bridge.publish_snapshot)
     return bridge
 

@@ -140,6 +140,31 @@ def test_queries_and_moves(fake: FakeElmoDrive, drive: ElmoDrive) -> None:
     assert drive.error_code() == 0
 
 
+@settings(deadline=None, max_examples=40)
+@given(value=st.integers(1, 10**9), mnemonic=st.sampled_from(["SP", "AC", "DC"]))
+def test_assignments_read_back_through_the_protocol(value: int, mnemonic: str) -> None:
+    fake = _SHARED.get("fake")
+    if fake is None:
+        fake = _SHARED["fake"] = FakeElmoDrive(name="fake-hypothesis")
+        _SHARED["drive"] = ElmoDrive.open(fake.port, name="pulley_x", timeout=TIMEOUT)
+    drive = _SHARED["drive"]
+    drive.set(mnemonic, value)
+    assert drive.query_int(mnemonic) == value
+    assert fake.log[-2:] == [f"{mnemonic}={value}", mnemonic]
+
+
+_SHARED: dict[str, object] = {}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _close_shared() -> Iterator[None]:
+    yield
+    if "drive" in _SHARED:
+        _SHARED["drive"].close()  # type: ignore[attr-defined]
+        _SHARED["fake"].close()  # type: ignore[attr-defined]
+        _SHARED.clear()
+
+
 def test_without_echo(cfg: RadsConfig) -> None:
     fake = FakeElmoDrive(echo=False)
     try:
@@ -196,6 +221,7 @@ def test_silent_drive_times_out_after_read_retries(fake: FakeElmoDrive, drive: E
     [
         ("partial", ElmoTimeout, "partial reply"),
         ("garbage", ElmoProtocolError, "garbage"),
+        ("flood", ElmoProtocolError, "garbage reply"),
         ("bad_echo", ElmoProtocolError, "wrong echo"),
         ("silent", ElmoTimeout, "no echo"),
     ],

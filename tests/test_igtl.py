@@ -243,3 +243,44 @@ def test_image_geometry_matches_m_from_px(cfg: RadsConfig) -> None:
     world = (m @ np.c_[px, np.zeros(3), np.ones(3)].T).T
     np.testing.assert_allclose(world[:, :2], m_from_px(cfg.ultrasound, px) * 1e3, atol=1e-9)
     assert np.linalg.det(m[:3, :3]) > 0
+
+
+def test_loop_publishes_its_estimate_through_attach_igtl(cfg: RadsConfig) -> None:
+    """The control loop (simulated, positions mode) with the bridge attached as a listener:
+    the client's TRANSFORM is one of the loop's published estimates, in mm."""
+    from server.backends import build_sim_backend
+    from server.clock import SimClock
+    from server.commands import SetDesired, Start
+    from server.igtl import attach_igtl
+    from server.loop import ControlService
+
+    assert attach_igtl(cfg, object()) is None  # off by default
+    on = replace(cfg, igtl={"enabled": True}, plant={"use_images": False})
+    clock = SimClock(0.0)
+    backend = build_sim_backend(on, clock, 0)
+    svc = ControlService(on, backend.actuators, backend.frames, clock=clock, beats=backend.beats,
+                         truth=backend.truth)
+    bridge = attach_igtl(on, svc, host="127.0.0.1", port=0)
+    assert bridge is not None
+    client = pyigtl.OpenIGTLinkClient(host="127.0.0.1", port=bridge.port)
+    try:
+        _until(lambda: bridge.connected, "the client")
+        assert svc.submit(SetDesired(0.003, 0.002)).accepted and svc.submit(Start(source="test")).accepted
+        estimates: list[np.ndarray] = []
+        got: list[Any] = []
+
+        def step() -> None:
+            s = svc.run_steps(1)
+            estimates.append(np.asarray(s.estimate[:2]) * 1e3)
+            got.extend(m for m in client.get_latest_messages() if m.device_name == "SheathTipToProbe")
+
+        _until(lambda: len(estimates) > 60 and got, "TRANSFORMs from the loop", step)
+        received = np.asarray(got[-1].matrix)[:2, 3]
+        gaps = np.min(np.linalg.norm(np.asarray(estimates) - received, axis=1))
+        assert gaps < 1e-3  # mm: float32 on the wire
+        assert np.linalg.norm(received) > 1.0  # the tip moved towards (3, 2) mm
+    finally:
+        client.stop()
+        bridge.close()
+        svc.stop()
+        backend.close()

@@ -16,7 +16,8 @@ What it models:
   (crossing one switches the motor off and latches MF bit 0x00400000);
 - injected faults (:meth:`FakeElmoDrive.inject_fault`) and misbehaviour switches
   (:meth:`FakeElmoDrive.misbehave`): ``silent`` (stops answering), ``partial`` (reply cut
-  before its terminator), ``garbage`` (bytes that are not the protocol), ``bad_echo``,
+  before its terminator), ``garbage`` (bytes that are not the protocol), ``flood`` (an
+  endless reply), ``bad_echo``,
   ``slow`` (reply after a delay), and :meth:`FakeElmoDrive.hangup` (port goes away).
 
 The motion itself lives in an :class:`AxisMechanics` object: :class:`TrapezoidalAxis`
@@ -46,7 +47,7 @@ SR_MOTOR_ON = 0x10
 SR_FAULT = 0x40
 SR_MOVING = 0x4000
 
-MISBEHAVIOURS = ("silent", "partial", "garbage", "bad_echo", "slow")
+MISBEHAVIOURS = ("silent", "partial", "garbage", "flood", "bad_echo", "slow")
 
 _COMMAND = re.compile(r"^([A-Za-z]{2})(?:\[(\d+)\])?(?:=(.*))?$")
 
@@ -239,7 +240,8 @@ class FakeElmoDrive:
         """Misbehave for the next ``count`` commands (None: until :meth:`behave`).
 
         Modes: ``silent`` (no echo, no reply), ``partial`` (echo, then the reply without its
-        terminator), ``garbage`` (echo, then bytes that are not the protocol), ``bad_echo``
+        terminator), ``garbage`` (echo, then bytes that are not the protocol), ``flood``
+        (echo, then 200 digits and no terminator), ``bad_echo``
         (a corrupted echo), ``slow`` (the reply after ``delay`` s, default 0.5).
         """
         if mode not in MISBEHAVIOURS:
@@ -365,6 +367,8 @@ class FakeElmoDrive:
             out = out[:-1] if len(out) > 1 else b""
         elif mode == "garbage":
             out = b"\xff\x13x%\x00;"
+        elif mode == "flood":
+            out = b"0123456789" * 20  # never terminated (a babbling line)
         elif mode == "slow":
             time.sleep(self.slow_delay)
         self._write(out)
