@@ -33,8 +33,10 @@ are ground truth for evaluation only; a controller must not use them.
 Fault hooks
 -----------
 :meth:`SimWorld.inject` ``(kind, start=None, duration=None, frames=None, **params)`` opens a
-window ``[start, start + duration)`` on the loop clock (default: from now, for ``frames``
-frame periods or forever). Frame faults apply to frames *exposed* in the window:
+window ``[start, start + duration)`` on the loop clock (default start: now; ``frames=n``: the
+next ``n`` exposures; neither ``duration`` nor ``frames``: until :meth:`SimWorld.clear`). It
+returns an id for :meth:`SimWorld.clear`; :meth:`SimWorld.active_faults` lists the open
+windows. Frame faults apply to frames *exposed* in the window:
 
 =================  ==========================================================================
 ``dropout``        no tip in the frame (as a random dropout)
