@@ -762,18 +762,28 @@ class ControlService:
                 if p_then is not None:
                     center = px_from_m(cfg.ultrasound, p_then[:2])
             image = frame.image
+            us = cfg.ultrasound
             if image.size == 0:
                 # position-only frames (simulator with plant.use_images = false)
                 pos = getattr(frame, "position_m", None)
                 det = None
                 if pos is not None:
                     meas = np.asarray(pos, dtype=float).reshape(2)
+            elif (image.ndim not in (2, 3) or image.shape[:2] != (us.height_px, us.width_px)
+                  or (image.ndim == 3 and image.shape[2] not in (1, 3, 4))):
+                # a wrong-sized frame is a bad frame, not an exception (issue 7, [S])
+                from rads_core.segmentation import Detection
+
+                det = Detection(False, reason=f"wrong frame shape {image.shape}, expected "
+                                f"({us.height_px}, {us.width_px})")
             else:
                 det = segment_tip(image, cfg.segmentation, cfg.ultrasound,
                                   cfg.geometry.sheath_radius, window_center_px=center,
                                   rng=self._rng)
                 if det.found and det.x_m is not None and det.y_m is not None:
                     meas = np.array([det.x_m, det.y_m], dtype=float)
+            if meas is not None and not np.all(np.isfinite(meas)):
+                meas = None  # a NaN position is a tip not found, not a good frame ([S])
             self._last_det = det
             self._last_latency = t - frame.t_exposure
             self._miss_streak = 0 if meas is not None else self._miss_streak + 1
@@ -906,12 +916,15 @@ class ControlService:
             return
         q = np.asarray(self.actuators.measured_jp(), dtype=float)
         err = np.abs(q - self._q_sent)
-        tol = self.cfg.supervisor.position_error_tolerance
+        sc = self.cfg.supervisor
+        tol = np.array([sc.position_error_tolerance, sc.position_error_tolerance,
+                        sc.stage_error_tolerance])
         if np.any(err > tol) or not np.all(np.isfinite(q)):
-            i = int(np.argmax(err)) if np.all(np.isfinite(q)) else 0
+            i = int(np.argmax(err / tol)) if np.all(np.isfinite(q)) else 0
+            unit = "m" if i == 2 else "rad"
             raise DriveFault(
                 f"following error of joint {('psi_x', 'psi_y', 'z_stage')[i]}: "
-                f"{err[i]:.4g} > tolerance {tol:.4g}")
+                f"{err[i]:.4g} {unit} > tolerance {tol[i]:.4g} {unit}")
 
     # ------------------------------------------------------------------ publishing
 

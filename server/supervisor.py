@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import collections
 import enum
+import logging
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -62,6 +63,9 @@ __all__ = [
     "ClampResult",
     "AUTO_RECOVER",
 ]
+
+
+_log = logging.getLogger("rads.supervisor")
 
 
 class Mode(enum.StrEnum):
@@ -195,6 +199,9 @@ class Supervisor:
     def _go(self, target: Mode, cause: str, message: str = "") -> Transition:
         tr = Transition(self._t, self._cycle, self.mode.value, target.value, cause, message)
         self.transitions.append(tr)
+        level = logging.WARNING if target in (Mode.FAULT, Mode.ESTOP, Mode.HOLD) else logging.INFO
+        _log.log(level, "t=%.3f cycle %d: %s -> %s (%s) %s", tr.t, tr.cycle, tr.source,
+                 tr.target, cause, message)
         self.transition_count += 1
         self.mode = target
         self.hold_reason = cause if target is Mode.HOLD else None

@@ -339,3 +339,69 @@ def test_run_steps_refused_while_thread_runs() -> None:
     finally:
         svc.stop()
         be.close()
+
+
+class _Slipping:
+    """Actuators wrapper whose encoders lag the setpoint by ``err`` on psi_x."""
+
+    def __init__(self, inner: Any, err: float) -> None:
+        self.inner, self.err = inner, err
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+    @property
+    def enabled(self) -> bool:
+        return self.inner.enabled
+
+    def measured_jp(self) -> np.ndarray:
+        q = np.asarray(self.inner.measured_jp(), dtype=float).copy()
+        q[0] += self.err
+        return q
+
+
+def test_following_error_beyond_tolerance_is_a_fault() -> None:
+    cfg = _cfg()
+    clock = SimClock()
+    be = build_sim_backend(cfg, clock, 2)
+    act = _Slipping(be.actuators, err=0.0)
+    svc = ControlService(cfg, act, be.frames, clock=clock, truth=be.truth)
+    svc.submit(Start())
+    svc.run_steps(5)
+    assert svc.snapshot().mode == "tracking"
+    act.err = 2 * cfg.supervisor.position_error_tolerance
+    s = svc.run_steps(1)
+    assert s.mode == "fault" and "following error of joint psi_x" in s.faults[0]
+    assert not be.actuators.enabled
+    be.close()
+
+
+def test_loop_stall_overruns_hold_then_recover() -> None:
+    """A listener holding the loop thread (a stall) makes cycles overrun: hold, then recover."""
+    cfg = _cfg()
+    clock = MonotonicClock()
+    be = build_sim_backend(cfg, clock, 4)
+    svc = ControlService(cfg, be.actuators, be.frames, clock=clock, truth=be.truth)
+    stall = {"on": False}
+    svc.add_listener(lambda snap: time.sleep(0.1) if stall["on"] else None)
+    svc.submit(Start())
+    svc.start()
+    try:
+        deadline = time.monotonic() + 10
+        while svc.snapshot().mode != "tracking" and time.monotonic() < deadline:
+            time.sleep(0.01)
+        stall["on"] = True
+        while svc.snapshot().mode != "hold" and time.monotonic() < deadline:
+            time.sleep(0.01)
+        stall["on"] = False
+        s = svc.snapshot()
+        assert s.mode == "hold" and s.hold_reason == "overrun"
+        assert s.loop_stats.overruns >= cfg.supervisor.overruns_hold
+        while svc.snapshot().mode != "tracking" and time.monotonic() < deadline + 5:
+            time.sleep(0.01)
+        causes = [t.cause for t in svc.snapshot().transitions]
+        assert causes[-2:] == ["overrun", "recovered"]
+        assert svc.running
+    finally:
+        svc.stop()
+        be.close()
