@@ -1,4 +1,5 @@
-"""Frame sources from files: image files, a directory of images, or a video file.
+"""Frame sources from files (image files, a directory of images, a video file) and synthetic
+frames rendered from a tip-position provider.
 
 Each source implements :class:`rads_core.hardware.FrameSource` (``latest()``, ``close()``)
 and can also be iterated for batch processing (``for frame in source: ...``), which yields
@@ -30,13 +31,16 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from rads_core.config import UltrasoundConfig
 from rads_core.hardware import Frame
+from rads_core.ultrasound import UltrasoundRenderer
 
 __all__ = [
     "IMAGE_SUFFIXES",
     "VIDEO_SUFFIXES",
     "FrameSourceError",
     "ImageFilesSource",
+    "SyntheticSource",
     "DirectorySource",
     "VideoFileSource",
     "list_images",
@@ -346,6 +350,89 @@ class VideoFileSource(_PacedSource):
         """Release the capture."""
         super().close()
         self._cap.release()
+
+
+class SyntheticSource:
+    """Synthetic B-mode frames of a tip that moves as ``tip_at(t)`` says (a FrameSource).
+
+    Frames are exposed every ``1 / fps`` seconds on ``clock`` and become available
+    ``delay`` seconds after their exposure (the imaging latency); ``latest()`` renders the
+    newest available one (once) with :class:`rads_core.ultrasound.UltrasoundRenderer`, the
+    tip velocity from a central difference of ``tip_at`` (motion smear), and
+    ``out_of_plane_at(t)`` [m] when given. For a whole simulated robot use
+    :class:`rads_core.sim.SimWorld`; this source is for demos and segmentation tests.
+
+    Parameters
+    ----------
+    us_cfg : UltrasoundConfig
+        Image geometry; ``frame_rate`` and ``delay`` are the defaults of ``fps``/``delay``.
+    sheath_radius : float
+        Sheath outer radius [m].
+    tip_at : callable
+        ``t [s] -> (x, y) [m]`` in the base frame.
+    out_of_plane_at : callable, optional
+        ``t [s] -> distance from the image plane [m]``.
+    fps, delay : float, optional
+        Frame rate [1/s] and exposure-to-availability latency [s].
+    clock : callable
+        Loop clock (default ``time.monotonic``).
+    seed : int
+        Seeds the textures and every frame (frame k uses ``default_rng([seed, k])``).
+    """
+
+    def __init__(
+        self,
+        us_cfg: UltrasoundConfig,
+        sheath_radius: float,
+        tip_at: Callable[[float], Sequence[float] | NDArray[np.float64]],
+        *,
+        out_of_plane_at: Callable[[float], float] | None = None,
+        fps: float | None = None,
+        delay: float | None = None,
+        clock: Callable[[], float] = time.monotonic,
+        seed: int = 0,
+    ) -> None:
+        self.fps = float(us_cfg.frame_rate if fps is None else fps)
+        self.delay = float(us_cfg.delay if delay is None else delay)
+        if not (math.isfinite(self.fps) and self.fps > 0):
+            raise ValueError(f"fps: expected a positive frame rate, got {fps!r}")
+        if not (math.isfinite(self.delay) and self.delay >= 0):
+            raise ValueError(f"delay: expected >= 0 s, got {delay!r}")
+        self.renderer = UltrasoundRenderer(us_cfg, sheath_radius, seed=seed, bank_size=3)
+        self.tip_at = tip_at
+        self.out_of_plane_at = out_of_plane_at
+        self.clock = clock
+        self.seed = seed
+        self._t0: float | None = None
+        self._last: Frame | None = None
+        self.closed = False
+
+    def latest(self) -> Frame | None:
+        """The newest frame whose exposure is at least ``delay`` old (None before)."""
+        if self.closed:
+            return None
+        now = self.clock()
+        if self._t0 is None:
+            self._t0 = now
+        k = int(math.floor((now - self.delay - self._t0) * self.fps + 1e-9))
+        if k < 0:
+            return None
+        if self._last is not None and self._last.index == k:
+            return self._last
+        t = self._t0 + k / self.fps
+        h = 0.5 / self.fps
+        tip = np.asarray(self.tip_at(t), dtype=np.float64)
+        vel = (np.asarray(self.tip_at(t + h), float) - np.asarray(self.tip_at(t - h), float)) / (2 * h)
+        oop = float(self.out_of_plane_at(t)) if self.out_of_plane_at is not None else 0.0
+        img, _ = self.renderer.render(
+            tip, rng=np.random.default_rng([self.seed, k]), out_of_plane_m=oop, speed_m_s=vel
+        )
+        self._last = Frame(image=img, t_exposure=t, index=k)
+        return self._last
+
+    def close(self) -> None:
+        """Stop giving frames."""
+        self.closed = True
 
 
 def open_frame_source(

@@ -281,3 +281,26 @@ def test_capture_from_a_real_video_file(tmp_path: Path) -> None:
         src.close()
     with pytest.raises(CaptureError, match="missing.avi"):
         CaptureSource(str(tmp_path / "missing.avi"))
+
+
+def test_synthetic_source_renders_the_provider_tip_with_delay() -> None:
+    from rads_core.config import RadsConfig
+    from rads_core.segmentation import segment_tip
+    from server.frames import SyntheticSource
+
+    cfg = RadsConfig()
+    clock = FakeClock()
+    src = SyntheticSource(cfg.ultrasound, cfg.geometry.sheath_radius,
+                          lambda t: (0.004 * np.sin(t), -0.003), clock=clock, seed=3)
+    assert isinstance(src, FrameSource)
+    assert src.latest() is None  # nothing exposed long enough ago yet (delay 0.2 s)
+    clock.t += 0.2 + 3.5 / 25
+    f = src.latest()
+    assert f is not None and f.index == 3 and f.t_exposure == pytest.approx(100.0 + 3 / 25)
+    assert src.latest() is f
+    det = segment_tip(f.image, cfg.segmentation, cfg.ultrasound, cfg.geometry.sheath_radius)
+    assert det.found
+    assert det.x_m == pytest.approx(0.004 * np.sin(f.t_exposure), abs=0.15e-3)
+    assert det.y_m == pytest.approx(-0.003, abs=0.15e-3)
+    src.close()
+    assert src.latest() is None
