@@ -32,6 +32,7 @@ from their own random streams, so the result does not depend on how the signal i
 
 from __future__ import annotations
 
+import bisect
 import math
 from collections import deque
 
@@ -85,6 +86,7 @@ class TrueValveMotion:
         frac = (heart.phase % (2.0 * math.pi)) / (2.0 * math.pi)
         self._starts: list[float] = [-frac * t0_period]
         self._periods: list[float] = [t0_period]
+        self._arrays: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
         # Gauss-Markov noise on a fixed grid, extended lazily.
         self._noise = np.zeros((1, 2)) if heart.noise == 0.0 else self._noise_rng.normal(
             0.0, heart.noise, size=(1, 2)
@@ -99,20 +101,24 @@ class TrueValveMotion:
         return self.mean_period * factor
 
     def _extend_beats(self, t: float) -> None:
+        grown = False
         while self._starts[-1] + self._periods[-1] <= t:
             self._starts.append(self._starts[-1] + self._periods[-1])
             self._periods.append(self._draw_period())
+            grown = True
+        if grown or self._arrays is None:
+            self._arrays = (np.asarray(self._starts), np.asarray(self._periods))
 
     def beat_times(self, t_end: float, t_start: float = 0.0) -> NDArray[np.float64]:
         """R-wave times in ``[t_start, t_end]`` [s], ascending, shape (M,)."""
         self._extend_beats(t_end)
         starts = np.asarray(self._starts)
-        return starts[(starts >= t_start) & (starts <= t_end)]
+        return starts[(starts >= t_start) & (starts <= t_end)].copy()
 
     def last_beat(self, t: float) -> float | None:
         """Most recent R-wave at or before ``t`` and at or after 0 [s]; None before the first."""
         self._extend_beats(t)
-        idx = int(np.searchsorted(np.asarray(self._starts), t, side="right")) - 1
+        idx = bisect.bisect_right(self._starts, t) - 1
         if idx < 0 or self._starts[idx] < 0.0:
             return None
         return self._starts[idx]
@@ -122,10 +128,9 @@ class TrueValveMotion:
         tt = np.asarray(t, dtype=float)
         if tt.size and not np.all(np.isfinite(tt)):
             raise ValueError("t: times must be finite")
-        if tt.size:
-            self._extend_beats(float(tt.max()))
-        starts = np.asarray(self._starts)
-        periods = np.asarray(self._periods)
+        self._extend_beats(float(tt.max()) if tt.size else 0.0)
+        assert self._arrays is not None
+        starts, periods = self._arrays
         idx = np.clip(np.searchsorted(starts, tt, side="right") - 1, 0, None)
         # Before beat 0 (t < t_0) extrapolate with the first period.
         return 2.0 * math.pi * (idx + (tt - starts[idx]) / periods[idx])
@@ -136,6 +141,9 @@ class TrueValveMotion:
         have = self._noise.shape[0]
         if n_needed <= have:
             return
+        # grow geometrically (amortised O(1) per sample over a long run); the samples are
+        # drawn in order from their own stream, so the result does not depend on the growth
+        n_needed = max(n_needed, 2 * have, 1024)
         rho = math.exp(-_NOISE_DT / self.cfg.noise_time_constant)
         q = self.cfg.noise * math.sqrt(1.0 - rho * rho)
         w = self._noise_rng.normal(0.0, q, size=(n_needed - have, 2))
