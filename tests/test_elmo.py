@@ -424,3 +424,21 @@ def test_missing_device_is_a_clear_error_at_start(cfg: RadsConfig) -> None:
     bad = replace(cfg, hardware={"port_pulley_x": "/dev/rads-missing-x"})
     with pytest.raises(ActuatorFault, match="drive pulley_x: cannot open serial port '/dev/rads-missing-x'"):
         ElmoActuators.from_config(bad)
+
+
+def test_cli_drives_status(capsys: pytest.CaptureFixture[str]) -> None:
+    from server.cli import main
+
+    fakes = [FakeElmoDrive(name=f"fake-cli-{i}") for i in range(3)]
+    try:
+        fakes[2].inject_fault(0x4)
+        assert main(["drives", "status", "--ports", *[f.port for f in fakes]]) == 0
+        out = capsys.readouterr().out
+        assert "pulley_x" in out and "MO=0 UM=5 PX=0 (+0.0000 rad)" in out
+        assert "stage" in out and "MF=0x00000004 (feedback loss)" in out
+        assert all(f.log == ["MO", "UM", "PX", "VX", "SR", "MF"] for f in fakes)  # reads only
+        assert main(["drives", "status", "--ports", fakes[0].port, fakes[1].port, "/dev/rads-none"]) == 1
+        assert "cannot open serial port '/dev/rads-none'" in capsys.readouterr().out
+    finally:
+        for f in fakes:
+            f.close()

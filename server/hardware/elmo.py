@@ -132,7 +132,7 @@ class ElmoCommError(DriveFault):
     def __init__(self, axis: str, command: str, message: str) -> None:
         self.axis = axis
         self.command = command
-        super().__init__(f"drive {axis}: {message} (command {command!r})")
+        super().__init__(f"drive {axis}: {message}" + (f" (command {command!r})" if command else ""))
 
 
 class ElmoTimeout(ElmoCommError):
