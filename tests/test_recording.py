@@ -435,3 +435,20 @@ def test_first_frames_arriving_after_the_first_flush_set_the_frame_shape(tmp_pat
         assert r.frame_shape == (30, 50) and r.n_frames == 3 and r.n_cycles == 8
         assert [int(r.frame(i)[0, 0]) for i in range(3)] == [5, 6, 7]
         assert r.frame_table("row").tolist() == [5, 6, 7]
+
+
+def test_a_failing_writer_reports_and_keeps_draining(tmp_path: Path) -> None:
+    class BrokenRecorder(SessionRecorder):
+        def _write(self, *args, **kwargs):  # type: ignore[no-untyped-def]
+            raise OSError("disk full")
+
+    rec = BrokenRecorder(tmp_path / "b.h5", queue_size=4, flush_interval=0.02)
+    accepted = 0
+    for k in range(40):  # far more than the queue holds: never blocks, never raises
+        accepted += rec.record({"t": 0.04 * k}, np.zeros((4, 4), np.uint8))
+        threading.Event().wait(0.002)
+    stats = rec.close()
+    assert stats.error == "OSError: disk full"
+    assert stats.rows == 0
+    assert stats.rows + stats.dropped_records == 40  # every record is accounted for
+    assert stats.dropped_frames == 40 and accepted >= 1

@@ -750,6 +750,9 @@ class SessionRecorder:
             except Exception as exc:  # noqa: BLE001 - report, never kill the producer
                 self._error = f"{type(exc).__name__}: {exc}"
                 log.error("recording %s failed: %s", self.path, self._error)
+                with self._lock:  # this batch is lost: count it
+                    self._dropped_records += len(pending) + len(events)
+                    self._dropped_frames += sum(p.image is not None for p in pending)
             pending, events = [], []
         self._finish()
 
