@@ -5,7 +5,8 @@ simulator.
 delay) through :class:`rads_core.ekf.DelayedEkf` and times, per control cycle,
 ``update`` (a measurement ``delay_frames`` old: fuse at the exposure step and re-propagate
 to now), ``estimate`` and ``predict`` — for both input parametrisations, with and without
-delay compensation — and prints the estimate error against the true tip.
+delay compensation — and prints the estimate error against the true tip. The commands go
+through A's backlash compensator (eq. 50) as in the loop.
 
 ``rads bench sim`` times :class:`rads_core.sim.SimWorld` per control cycle: integrating the
 physics up to ``now`` (``plant.substep`` substeps, one frame capture), and ``latest()`` with
@@ -27,6 +28,7 @@ import numpy as np
 
 from rads_core.config import RadsConfig, replace
 from rads_core.ekf import DelayedEkf
+from rads_core.hysteresis import BacklashCompensator
 from rads_core.kinematics import SheathGeometry, input_from_tip, input_to_pulleys
 from rads_core.plant import stage_setpoint
 from rads_core.sim import SimWorld
@@ -66,6 +68,7 @@ def bench_ekf(cfg: RadsConfig, cycles: int, seed: int) -> list[dict[str, Any]]:
             u = input_from_tip(geom, _target(0.0), param)
             world.plant.reset(np.r_[input_to_pulleys(geom, u, param), 0.0])
             ekf = DelayedEkf(cfg.ekf, geom, period, param, compensate_delay=comp, u0=u)
+            hyst = BacklashCompensator.from_config(cfg.hysteresis)
             t_upd: list[float] = []
             t_est: list[float] = []
             t_pred: list[float] = []
@@ -88,6 +91,8 @@ def bench_ekf(cfg: RadsConfig, cycles: int, seed: int) -> list[dict[str, Any]]:
                     errs.append(float(np.linalg.norm(est.p[:2] - world.truth()["tip"][:2])))
                 u_next = input_from_tip(geom, _target((k + 1) * period), param)
                 psi = input_to_pulleys(geom, u_next, param)
+                if cfg.hysteresis.enabled:
+                    psi = hyst.apply(psi, period)
                 world.servo_jp(np.array([psi[0], psi[1], stage_setpoint(geom, est.p[2])]))
                 t0 = time.perf_counter()
                 ekf.predict(u_next - u)
@@ -155,7 +160,9 @@ def _main_ekf(args: argparse.Namespace) -> int:
               f"{r['estimate']['p50_ms']:>6.3f}/{r['estimate']['p99_ms']:<6.3f}  "
               f"{r['predict']['p50_ms']:>6.3f}/{r['predict']['p99_ms']:<6.3f}  "
               f"{r['error_mm']:>8.3f}  {r['gated']}")
-    print(f"{args.cycles} cycles, open-loop ellipse on the default plant (positions), seed {args.seed}; {_load()}")
+    print(f"{args.cycles} cycles, open-loop ellipse (~35 mm/s) on the default plant, positions, "
+          f"backlash compensation {'on' if load_config(args.config).hysteresis.enabled else 'off'}, "
+          f"seed {args.seed}; {_load()}")
     return 0
 
 
