@@ -236,6 +236,10 @@ class SegmentationConfig(_Section):
         0.5, 0.0, 4.0, doc="fewest inliers for a detection, as a fraction of the half circumference pi*r"
     )
     refine_iterations: int = param(3, 0, 50, doc="least-squares refit/re-collect rounds on the inliers")
+    early_stop: float = param(
+        0.999, 0.0, 0.999999,
+        doc="stop RANSAC early once this confidence of having sampled an all-inlier triple is reached (0: always all n iterations, as in the paper)",
+    )
     min_depth: float = param(
         0.005, 0.0, 0.3, doc="shallowest tip centre depth [m]: excludes the probe's near-field band"
     )
@@ -291,8 +295,8 @@ class MpcConfig(_Section):
         1.0, 0.0, 1e12,
         doc="L1 weight of position/region slack [1/m] on the SI cost (1 mm costs like a 31 mm error; exact penalty)",
     )
-    eps_abs: float = param(1e-5, 1e-12, 1e-2, doc="OSQP absolute tolerance (internal units: mm, mm^2 cost)")
-    eps_rel: float = param(1e-5, 1e-12, 1e-2, doc="OSQP relative tolerance")
+    eps_abs: float = param(1e-4, 1e-12, 1e-2, doc="OSQP absolute tolerance (internal units: mm, mm^2 cost)")
+    eps_rel: float = param(1e-4, 1e-12, 1e-2, doc="OSQP relative tolerance")
     max_iter: int = param(4000, 1, 1_000_000, doc="OSQP iteration limit")
     input_weight_curvature: tuple[float, ...] = param(
         (1e-7, 1e-7), 0.0, 1e3, length=2,
@@ -305,7 +309,7 @@ class MpcConfig(_Section):
     max_regions: int = param(8, 0, 64, doc="forbidden regions the QP has room for (one half-plane each)")
     region_margin: float = param(0.0, 0.0, 0.01, doc="extra clearance kept from forbidden regions [m]")
     slack_weight_l2: float = param(1e3, 0.0, 1e12, doc="quadratic weight of the slack [1/m^2] on the SI cost")
-    polish: bool = param(False, doc="OSQP solution polishing (active constraints to machine precision, ~0.2 ms)")
+    polish: bool = param(True, doc="OSQP solution polishing (active constraints to machine precision)")
     time_limit: float = param(0.0, 0.0, 10.0, doc="OSQP wall-clock limit per solve [s] (0: none; non-zero makes simulations load-dependent)")
 
     def _check(self) -> None:

@@ -15,7 +15,10 @@ Pipeline (paper Fig. 4 b-d, Algorithm 2):
    acceptable only if its inliers cover at least ``min_coverage`` of the angular bins
    (``coverage_bins`` over the half circle facing the transducer, up, row 0) in *each* of the
    two quarters of that half, and ``J_c >= max(min_inliers, min_arc_fraction * pi * r)``;
-   (III) evaluation: the acceptable model with the largest consensus is kept.
+   (III) evaluation: the acceptable model with the largest consensus is kept. With
+   ``early_stop = p > 0`` the hypotheses are evaluated chunk by chunk and the loop ends once
+   ``log(1 - p) / log(1 - w^3)`` hypotheses were evaluated, ``w`` being the best consensus's
+   inlier fraction (adaptive RANSAC); ``early_stop = 0`` evaluates all ``n`` (the paper).
 
 4. Refinement: geometric least squares (Gauss-Newton on ``||x - c|| - r``) on the inliers,
    re-collecting the inliers of the refined circle, ``refine_iterations`` rounds (sub-pixel).
@@ -70,7 +73,7 @@ REASONS = (
     "no consensus",
 )
 
-_CHUNK_ELEMENTS = 1 << 16  # (hypothesis, edge point) pairs evaluated per chunk
+_CHUNK_ELEMENTS = 1 << 15  # (hypothesis, edge point) pairs evaluated per chunk
 
 
 @dataclass(frozen=True)
@@ -351,6 +354,7 @@ def _ransac(
         ok &= (cy - r >= -0.5) & (cx - r >= -0.5) & (cx + r <= img_w - 0.5)
     if not ok.any():
         return ("radius out of band" if not band_ok.any() else "no consensus"), None, 0, 0.0
+    hyp_index = np.flatnonzero(ok)  # hypothesis number of each candidate
     cx, cy, r = cx[ok], cy[ok], r[ok]
     # cost C(m_c, x_c) only against the points of the block that can hold the circle
     g0, k0, g1, k1 = grid.segments(cx, cy)
@@ -420,6 +424,13 @@ def _ransac(
             k = int(np.argmax(score))
             if score[k] > best_j:
                 best_j, best_k, best_cov = int(score[k]), s + k, float(cov[k])
+        if cfg.early_stop > 0 and best_j > 0:
+            # adaptive termination (Hartley & Zisserman, alg. 4.5): with inlier fraction w an
+            # all-inlier triple is drawn within log(1 - p) / log(1 - w^3) hypotheses
+            w3 = min(best_j / m, 1.0) ** 3
+            needed = 0.0 if w3 >= 1.0 else math.log(1.0 - cfg.early_stop) / math.log1p(-w3)
+            if hyp_index[e - 1] + 1 >= needed:
+                break
     if best_k < 0:
         return "no consensus", None, 0, 0.0
     return "", (float(cx[best_k]), float(cy[best_k]), float(r[best_k])), best_j, best_cov
