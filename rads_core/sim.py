@@ -52,17 +52,21 @@ windows. Frame faults apply to frames *exposed* in the window:
                    keep their last setpoint
 =================  ==========================================================================
 
+Public methods are serialised by a lock, so a fault harness or a viewer may call
+:meth:`SimWorld.inject` / :meth:`SimWorld.truth` from another thread while the loop runs.
 The physics substep does no kinematics (only motors, backlash, stage); the kinematics of the
 true geometry is evaluated per exposed frame and per :meth:`SimWorld.truth` call.
 """
 
 from __future__ import annotations
 
+import functools
 import math
+import threading
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, TypeVar, cast
 
 import cv2
 import numpy as np
@@ -95,6 +99,20 @@ DETECTION_VISIBILITY = 0.1
 
 _EMPTY_IMAGE = np.zeros((0, 0), dtype=np.uint8)
 _EMPTY_IMAGE.setflags(write=False)
+
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+def _locked(method: _F) -> _F:
+    """Serialise a public SimWorld call (the loop thread and, e.g., a fault harness)."""
+
+    @functools.wraps(method)
+    def wrapper(self: SimWorld, *args: Any, **kwargs: Any) -> Any:
+        with self._lock:
+            return method(self, *args, **kwargs)
+
+    return cast(_F, wrapper)
 
 
 @dataclass(frozen=True)
@@ -163,6 +181,7 @@ class SimWorld:
         if not callable(now):
             raise TypeError("now: expected a callable returning the loop time [s]")
         self.cfg = cfg
+        self._lock = threading.RLock()
         self._now = now
         self.seed = int(cfg.plant.seed if seed is None else seed)
         self.t0 = float(now())
@@ -280,6 +299,7 @@ class SimWorld:
             self.stats["frames_without_tip"] += 1
 
     # ------------------------------------------------------------------ frames
+    @_locked
     def latest(self) -> SimFrame | None:
         """The newest frame whose exposure + delay <= now (FrameSource), or None yet."""
         now = self._advance()
@@ -371,6 +391,7 @@ class SimWorld:
                 self.stats["drive_faults"] += 1
                 raise DriveFault("simulated drives: disconnected (injected fault)")
 
+    @_locked
     def enable(self) -> None:
         """Power the drives; they hold the present position until commanded."""
         now = self._advance()
@@ -378,6 +399,7 @@ class SimWorld:
         self.plant.command(self.plant.motor)
         self._enabled = True
 
+    @_locked
     def disable(self) -> None:
         """Power off: the motors stop where they are (gearhead friction); never raises."""
         try:
@@ -392,6 +414,7 @@ class SimWorld:
         """Whether the drives are powered."""
         return self._enabled
 
+    @_locked
     def servo_jp(self, q: NDArray[np.float64]) -> None:
         """Joint setpoint ``[psi_x rad, psi_y rad, z_stage m]``; ignored (and counted in
         ``stats["ignored_commands"]``) while disabled; stage clipped to ``limits.stage_travel``.
@@ -410,18 +433,21 @@ class SimWorld:
             return
         self.plant.command(q)
 
+    @_locked
     def measured_jp(self) -> NDArray[np.float64]:
         """Encoder positions ``[psi_x, psi_y, z_stage]`` (motor side, before the backlash)."""
         now = self._advance()
         self._check_drive(now)
         return self.plant.motor.copy()
 
+    @_locked
     def close(self) -> None:
         """Disable; later actuator calls raise DriveFault."""
         self.disable()
         self._closed = True
 
     # ------------------------------------------------------------------ beats
+    @_locked
     def last_beat(self) -> float | None:
         """Time of the most recent R-wave on the loop clock [s] (BeatSource)."""
         now = self._advance()
@@ -429,10 +455,12 @@ class SimWorld:
         return None if tb is None else self.t0 + tb
 
     # ------------------------------------------------------------------ truth
+    @_locked
     def valve_position(self, t: ArrayLike) -> NDArray[np.float64]:
         """True valve position at loop times ``t`` [m], shape ``t.shape + (2,)``."""
         return self.heart.position(np.asarray(t, dtype=float) - self.t0)
 
+    @_locked
     def truth(self) -> dict[str, Any]:
         """Ground truth now: ``t``, ``tip`` (3,) base frame incl. stage, ``tip_sheath`` (3,),
         ``valve`` (2,), ``stage_z``, ``out_of_plane``, ``motor`` (3,), ``tendon`` (2,) — SI."""
@@ -452,6 +480,7 @@ class SimWorld:
         }
 
     # ------------------------------------------------------------------ faults
+    @_locked
     def inject(
         self,
         kind: str,
@@ -515,6 +544,7 @@ class SimWorld:
         self._faults.append(_Fault(kind, t_start, t_start + length, dict(params)))
         return len(self._faults) - 1
 
+    @_locked
     def clear(self, fault_id: int | None = None) -> None:
         """End one fault window now (by id) or all of them (None)."""
         now = self._advance()
@@ -522,6 +552,7 @@ class SimWorld:
         for f in targets:
             f.end = min(f.end, now)
 
+    @_locked
     def active_faults(self) -> list[str]:
         """Kinds of the fault windows open now."""
         now = self._advance()

@@ -280,3 +280,30 @@ def test_time_origin_is_the_clock_at_construction() -> None:
     assert 1000.5 - f.t_exposure >= cfg.ultrasound.delay - 1e-9
     assert world.last_beat() == pytest.approx(1000.0)
     assert world.truth()["t"] == 1000.5
+
+
+def test_calls_from_another_thread_are_serialised() -> None:
+    import threading
+
+    world, clock = _world()
+    world.enable()
+    errors: list[BaseException] = []
+
+    def reader() -> None:
+        try:
+            for _ in range(300):
+                tr = world.truth()
+                assert np.all(np.isfinite(tr["tip"]))
+                world.active_faults()
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            errors.append(exc)
+
+    th = threading.Thread(target=reader)
+    th.start()
+    for k in range(300):
+        clock.t = k * T
+        world.latest()
+        world.servo_jp(np.r_[_pulleys(3e-3 * np.sin(k * 0.1), 0.0), 0.0])
+    th.join()
+    assert not errors, errors
+    assert world.stats["frames_exposed"] == int(round(299 * T / world.frame_period)) + 1
