@@ -80,7 +80,7 @@ class Console3D:
     update_hz : float
         Scene/plot refresh rate (default 10 Hz).
     image_hz : float
-        Image-plane texture refresh rate (default 4 Hz; each assignment re-encodes).
+        Image-plane texture refresh rate (default 3 Hz; each assignment re-encodes).
     strict_port : bool
         Refuse to start (:class:`ConsolePortInUse`) when ``port`` is taken instead of
         letting viser move to the next free port.
@@ -95,7 +95,7 @@ class Console3D:
         port: int = 8080,
         token: str | None = None,
         update_hz: float = 10.0,
-        image_hz: float = 4.0,
+        image_hz: float = 3.0,
         strict_port: bool = True,
     ) -> None:
         if not (update_hz > 0 and image_hz > 0):
@@ -596,7 +596,7 @@ class Console3D:
         beat = 2 * math.pi / ((self.cfg.valve.omega_x + self.cfg.valve.omega_y) / 2)
         recent = [e for (te, e) in self._errors if te >= t - _MEAN_BEATS * beat]
         mean = sum(recent) / len(recent) if recent else math.nan
-        if len(self._plot) >= 2:
+        if len(self._plot) >= 2 and self.updates % 2 == 0:  # plots at half the scene rate
             arr = np.asarray(self._plot, dtype=float)
             arr = arr[arr[:, 0] >= t - _PLOT_S]
             if len(arr) >= 2:

@@ -8,6 +8,8 @@ workspace box and the intersection of a click ray with the image plane.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -44,13 +46,7 @@ class Backbone:
         if samples < 2:
             raise ValueError(f"samples: expected >= 2, got {samples}")
         self.geom = geom
-        fractions = np.linspace(1.0 / (samples - 1), 1.0, samples - 1)
-        # One shortened geometry per sample point: the tip of an arc of length s with no
-        # link is the backbone point at arc length s (eq. 12 with l_t = 0).
-        self._partial = [
-            SheathGeometry(geom.arc_length * f, 0.0, geom.tendon_offset, geom.pulley_radius)
-            for f in fractions
-        ]
+        self._s = np.linspace(0.0, geom.arc_length, samples)  # arc length of each sample [m]
 
     def arc_parameters(self, tip_xy_m: NDArray[np.float64]) -> tuple[float, float]:
         """``(phi, kappa)`` whose tip is at lateral position ``tip_xy_m`` [m] (clipped to reach)."""
@@ -64,11 +60,22 @@ class Backbone:
         return float(phi), float(kappa)
 
     def points_mm(self, phi: float, kappa: float) -> NDArray[np.float64]:
-        """Backbone polyline ``(samples + 1, 3)`` [mm]: base, arc samples, then the tip."""
-        pts = [np.zeros(3)]
-        pts.extend(np.asarray(tip_position(g, phi, kappa), dtype=float) for g in self._partial)
-        pts.append(np.asarray(tip_position(self.geom, phi, kappa), dtype=float))
-        return np.stack(pts) * MM
+        """Backbone polyline ``(samples + 1, 3)`` [mm]: arc samples from the base, then the tip.
+
+        Arc point at arc length ``s`` (eq. 12 with ``l_t = 0`` and ``ell = s``):
+        ``rho(s) = s^2 kappa V(kappa s)``, ``z(s) = s S(kappa s)`` with ``S = sin x / x``,
+        ``V = (1 - cos x) / x^2`` (exact at kappa = 0); the last point is the tip from
+        :func:`rads_core.kinematics.tip_position` (arc + rigid link).
+        """
+        s = self._s
+        x = kappa * s
+        sinc = np.sinc(x / np.pi)  # sin(x)/x
+        half = np.sinc(x / (2 * np.pi))
+        verc = 0.5 * half * half  # (1 - cos x)/x^2 = 2 sin^2(x/2)/x^2 = sinc^2(x/2)/2
+        rho = kappa * s * s * verc
+        pts = np.column_stack([rho * math.cos(phi), rho * math.sin(phi), s * sinc])
+        tip = np.asarray(tip_position(self.geom, phi, kappa), dtype=float)
+        return np.vstack([pts, tip]) * MM
 
     @staticmethod
     def segments(points: NDArray[np.float64]) -> NDArray[np.float64]:

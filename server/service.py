@@ -25,7 +25,80 @@ from typing import Any
 from rads_core.config import RadsConfig
 from server.api.auth import generate_token
 
-__all__ = ["PortInUseError", "ConsoleProcess", "resolve_token", "bind_socket", "build_service"]
+__all__ = [
+    "PortInUseError", "ConsoleProcess", "resolve_token", "bind_socket", "build_service",
+    "prioritise_loop",
+]
+
+LOOP_THREAD_NAME = "rads-control-loop"
+GIL_SWITCH_INTERVAL = 0.0005
+"""Seconds a thread may hold the GIL before it must offer it (CPython default 0.005)."""
+
+
+def prioritise_loop(priority: int = 50) -> str:
+    """Give the control-loop thread real-time scheduling and shorten the GIL switch interval.
+
+    The loop shares the GIL with uvicorn and viser; with the default 5 ms switch interval
+    a busy web thread can delay a cycle start by several milliseconds. This sets
+    ``sys.setswitchinterval(0.5 ms)`` for the process and, when permitted (root or
+    ``CAP_SYS_NICE``), ``SCHED_FIFO`` at ``priority`` for the thread named
+    ``rads-control-loop``, else a nice value of -10, else nothing.
+
+    Returns
+    -------
+    str
+        What was applied (for the start-up message).
+    """
+    import sys
+
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL)
+    helpers = _raise_helper_threads()
+    thread = next((t for t in threading.enumerate() if t.name == LOOP_THREAD_NAME), None)
+    if thread is None or thread.native_id is None:
+        return "GIL switch interval 0.5 ms (loop thread not found)"
+    tid = thread.native_id
+    try:
+        os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+        return f"loop thread SCHED_FIFO {priority}, {helpers}, GIL switch interval 0.5 ms"
+    except (AttributeError, PermissionError, OSError):
+        pass
+    try:
+        os.setpriority(os.PRIO_PROCESS, tid, -10)
+        return f"loop thread nice -10, {helpers}, GIL switch interval 0.5 ms"
+    except (AttributeError, PermissionError, OSError):
+        return "GIL switch interval 0.5 ms (no permission to raise the loop priority)"
+
+
+def _raise_helper_threads(rr_priority: int = 10, nice: int = -5) -> str:
+    """Raise the CPU priority of this process's other threads (not the main thread).
+
+    A web or console thread that holds the GIL and is preempted by another process would
+    stall the loop (priority inversion through the GIL). They get ``SCHED_RR`` at a low
+    real-time priority (below the loop's), else nice -5; threads they create later inherit
+    it. The main thread keeps its priority so subprocesses it starts (for example browsers
+    in a benchmark) do not inherit it. Best effort; returns what was applied.
+    """
+    main = threading.main_thread().native_id
+    try:
+        tids = [int(x) for x in os.listdir("/proc/self/task")]
+    except OSError:
+        return "helper threads unchanged"
+    applied = "helper threads unchanged"
+    for tid in tids:
+        if tid == main:
+            continue
+        try:
+            os.sched_setscheduler(tid, os.SCHED_RR, os.sched_param(rr_priority))
+            applied = f"web/console threads SCHED_RR {rr_priority}"
+            continue
+        except (AttributeError, PermissionError, OSError):
+            pass
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+            applied = f"web/console threads nice {nice}"
+        except (PermissionError, OSError):
+            break
+    return applied
 
 
 class PortInUseError(RuntimeError):
@@ -130,6 +203,9 @@ class ConsoleProcess:
         Start the viser console.
     on_close : callable, optional
         Called last on shutdown (e.g. close the backend's devices).
+    realtime : bool
+        Raise the loop thread's priority and shorten the GIL switch interval
+        (:func:`prioritise_loop`).
     """
 
     def __init__(
@@ -143,6 +219,7 @@ class ConsoleProcess:
         console_port: int = 8080,
         console: bool = True,
         on_close: Callable[[], None] | None = None,
+        realtime: bool = True,
     ) -> None:
         self.service = service
         self.cfg = cfg
@@ -152,6 +229,8 @@ class ConsoleProcess:
         self.console_port = int(console_port)
         self.with_console = bool(console)
         self.on_close = on_close
+        self.realtime = bool(realtime)
+        self.priority_note = "default scheduling"
         self.console: Any = None
         self._uvicorn: Any = None
         self._api_thread: threading.Thread | None = None
@@ -198,6 +277,8 @@ class ConsoleProcess:
             )
             self._uvicorn = uvicorn.Server(config)
             self.service.start()
+            if self.realtime:
+                self.priority_note = prioritise_loop()
             self._api_thread = threading.Thread(
                 target=self._uvicorn.run, kwargs={"sockets": [self._sock]},
                 name="rads-api", daemon=True,

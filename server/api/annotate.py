@@ -2,12 +2,13 @@
 
 Used by ``GET /api/frame.jpg``, the dashboard and the 3D console's image plane. One
 :class:`FrameAnnotator` caches the JPEG of the newest snapshot, so any number of
-clients polling the frame cost one encode per loop cycle at most.
+clients polling the frame cost at most one encode per cycle and ~12 per second.
 """
 
 from __future__ import annotations
 
 import threading
+import time
 from typing import Any
 
 import cv2
@@ -147,18 +148,28 @@ class FrameAnnotator:
         JPEG quality 1..100.
     """
 
-    def __init__(self, cfg: RadsConfig, quality: int = 80) -> None:
+    def __init__(self, cfg: RadsConfig, quality: int = 80, min_interval: float = 0.08) -> None:
         self._cfg = cfg
         self._quality = int(quality)
+        self._min_interval = float(min_interval)
         self._lock = threading.Lock()
         self._key: tuple[int, int] | None = None
         self._jpeg = b""
+        self._t = -1e9
+        self.encodes = 0
 
     def jpeg(self, snap: Any) -> bytes:
-        """JPEG of ``annotate(snap)``, re-encoded only when the snapshot changed."""
+        """JPEG of ``annotate(snap)``.
+
+        Re-encoded only when the snapshot changed and the cached one is older than
+        ``min_interval`` seconds, so many polling clients cost at most ~12 encodes/s.
+        """
         key = (int(getattr(snap, "cycle", 0)), id(snap))
         with self._lock:
-            if key != self._key:
+            now = time.monotonic()
+            if key != self._key and (now - self._t >= self._min_interval or not self._jpeg):
                 self._jpeg = encode_jpeg(annotate(snap, self._cfg), self._quality)
                 self._key = key
+                self._t = now
+                self.encodes += 1
             return self._jpeg

@@ -34,6 +34,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="viser 3D console port (default: [server].console_port, 8080)")
     p.add_argument("--no-console", action="store_true", help="do not start the 3D console")
     p.add_argument("--seed", type=int, default=None, help="simulator seed (default: [plant].seed)")
+    p.add_argument("--no-realtime", action="store_true",
+                   help="do not raise the loop thread's priority (SCHED_FIFO when permitted)")
     p.set_defaults(func=guarded(_serve))
 
 
@@ -68,7 +70,7 @@ def _serve(args: argparse.Namespace) -> int:
         raise CliError(f"cannot open the {args.backend} backend: {exc}") from None
     proc = ConsoleProcess(service, cfg, token=token, host=host, api_port=api_port,
                           console_port=console_port, console=not args.no_console,
-                          on_close=backend.close)
+                          on_close=backend.close, realtime=not args.no_realtime)
     try:
         proc.start()
     except PortInUseError as exc:
@@ -89,6 +91,7 @@ def _serve(args: argparse.Namespace) -> int:
             print(f"  3D console: {proc.console_url}", flush=True)
         source = "generated" if generated else "from RADS_TOKEN"
         print(f"  access token ({source}): {token}", flush=True)
+        print(f"  scheduling: {proc.priority_note}", flush=True)
         print("Press Ctrl-C to disable the motors and stop.", flush=True)
         while not stop.wait(0.5):
             pass
