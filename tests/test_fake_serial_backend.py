@@ -103,13 +103,23 @@ def _tracking_run(backend: Backend, clock: SimClock, cfg: RadsConfig, n: int) ->
     return svc, snaps
 
 
-def test_loop_tracks_a_circle_on_fake_serial(fake_serial: tuple[Backend, SimClock], positions_cfg: RadsConfig) -> None:
-    backend, clock = fake_serial
+@pytest.mark.parametrize("images", [False, True], ids=["positions", "images"])
+def test_loop_tracks_a_circle_on_fake_serial(cfg: RadsConfig, images: bool) -> None:
+    """One revolution of the paper's circle (6 mm at 2 mm/s), simulated time; with images the
+    frames are rendered from the fake drives' positions and segmented by the loop."""
+    rcfg = replace(cfg, plant={"use_images": images})
+    clock = SimClock(0.0)
+    backend = build_fake_serial_backend(rcfg, clock, seed=0)
     skip = 50
-    n = skip + int(round(2 * np.pi * RADIUS / SPEED / positions_cfg.loop.period))  # one revolution
-    svc, snaps = _tracking_run(backend, clock, positions_cfg, n)
-    svc.stop()
-    assert {s.mode for s in snaps} == {"tracking"}
+    n = skip + int(round(2 * np.pi * RADIUS / SPEED / rcfg.loop.period))  # one revolution
+    try:
+        svc, snaps = _tracking_run(backend, clock, rcfg, n)
+        svc.stop()
+    finally:
+        backend.close()
+    if images:
+        assert sum(s.measured is not None for s in snaps) > 0.8 * n  # the loop segmented the frames
+    assert {s.mode for s in snaps} == {"tracking"}, [t for s in snaps[-1:] for t in s.transitions]
     tips = np.array([s.truth["tip"][:2] for s in snaps[skip:]])
     desired = np.array([s.desired for s in snaps[skip:]])
     err = np.linalg.norm(tips - desired, axis=1)
