@@ -404,10 +404,17 @@ def _plot_trajectory(s: _Series, path: Path) -> None:
     ax.plot(s.ref[m, 0] * MM, s.ref[m, 1] * MM, "r-", lw=1.2, label="reference r")
     if tip is not None:
         ax.plot(tip[m, 0] * MM, tip[m, 1] * MM, "b-", lw=0.9, label=tip_label)
-    ax.set_aspect("equal", adjustable="datalim")
+    extent = [pm]
+    for arr in (s.ref[m], tip[m] if tip is not None else None):
+        if arr is not None and np.isfinite(arr).any():
+            extent.append(float(np.nanmax(np.abs(arr))) * MM)
+    lim = 1.15 * max(extent)
+    ax.set_xlim(-lim, lim)
+    ax.set_ylim(-lim, lim)
+    ax.set_aspect("equal")
     ax.set_xlabel("x [mm]")
     ax.set_ylabel("y [mm]")
-    ax.set_title("Tip trajectory (cf. paper Fig. 9)")
+    fig.suptitle("Tip trajectory (cf. paper Fig. 9): reference red, tip blue, forbidden regions red")
     _legend(ax)
     for row, axis in enumerate("xy"):
         a = fig.add_subplot(gs[row, 1])
