@@ -217,10 +217,14 @@ class ElmoActuators:
         axis = getattr(exc, "axis", None)
         off = self._all_off()
         self._enabled = False
-        state = "all motors disabled" if all(off) else (
-            "motors disabled on " + ", ".join(n for n, ok in zip(AXIS_NAMES, off, strict=True) if ok)
-            + "; could not confirm MO=0 on " + ", ".join(n for n, ok in zip(AXIS_NAMES, off, strict=True) if not ok)
-        )
+        on_ok = [n for n, ok in zip(AXIS_NAMES, off, strict=True) if ok]
+        on_bad = [n for n, ok in zip(AXIS_NAMES, off, strict=True) if not ok]
+        if not on_bad:
+            state = "all motors disabled"
+        elif not on_ok:
+            state = "MO=0 sent to every drive, none confirmed it (" + ", ".join(on_bad) + ")"
+        else:
+            state = f"motors disabled on {', '.join(on_ok)}; could not confirm MO=0 on {', '.join(on_bad)}"
         self.fault = f"{action} failed: {exc}; {state}"
         return ActuatorFault(self.fault, axis=axis, cause=exc)
 
