@@ -133,7 +133,15 @@ class Controller(Protocol):
 
 
 class MpcController:
-    """The MPC (``"mpc"`` or ``"mpc-no-preview"``): a thin adapter over ``TipMpc``."""
+    """The MPC (``"mpc"`` or ``"mpc-no-preview"``): a thin adapter over ``TipMpc``.
+
+    It plans in the estimator's *effective* input (``ControlInput.u`` is the EKF's ``u``,
+    ``J_R`` is evaluated there), so its increment is the one the tip should see; the loop
+    maps it to the command with the inverse of the EKF's increment gain.
+    """
+
+    #: The increment ``a`` is in the effective input space (see :class:`ControlOutput`).
+    effective = True
 
     def __init__(self, cfg: RadsConfig, geom: Any, period: float, *, preview: bool = True) -> None:
         from rads_core.mpc import TipMpc
@@ -181,6 +189,8 @@ class PidController:
     """
 
     preview = False
+    #: The increment is a commanded one (the baseline does not use the estimated gain).
+    effective = False
 
     def __init__(self, cfg: RadsConfig, geom: Any, period: float) -> None:
         self.name = "pid"

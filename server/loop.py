@@ -580,6 +580,11 @@ class ControlService:
                     self._overruns += 1
                     self._overrun_flag = True
                     deadline += missed * period
+                    if missed >= self.cfg.supervisor.overruns_hold:
+                        # one stall over several periods misses as many deadlines as that
+                        # many overruns in a row (e.g. another thread holding the GIL) ([S])
+                        self.supervisor.set_time(t, self._k)
+                        self.supervisor.hold("overrun", f"the loop stalled for {missed} periods")
                 else:
                     self._overrun_flag = False
                 clock.sleep_until(deadline)
@@ -861,24 +866,25 @@ class ControlService:
             if tr is not None:
                 self._on_transition(tr, Mode(tr.source), None, t)
             if sup.mode is Mode.TRACKING:
-                u_req = self._u_cmd + (a if finite_cmd else 0.0)
-                from rads_core.kinematics import input_to_tip
-
-                f_cmd = np.asarray(input_to_tip(self.geom, self._u_cmd, self.parametrisation))
-                offset = est.p[:2] - f_cmd[:2]
-                res = self.clamp.apply(u_req, self._u_cmd, offset,
-                                       self._clamp_regions,
-                                       s.position_max, s.speed_max)
+                # Clamp in the estimator's effective-input space: the plant realises
+                # gain @ a of a commanded increment a, and the tip is f(u_est) + bias.
+                gain, gain_inv = self._gain(est)
+                if not finite_cmd:
+                    a = np.zeros(2)
+                a_eff_req = a if getattr(self.controller, "effective", False) else gain @ a
+                res = self.clamp.apply(est.u + a_eff_req, est.u, est.bias,
+                                       self._clamp_regions, s.position_max, s.speed_max)
                 clamped = res.clamped
-                u_new = res.u
-                a_applied = u_new - self._u_cmd
+                a_eff = res.u - est.u
+                a_applied = gain_inv @ a_eff
+                u_new = self._u_cmd + a_applied
                 timer.mark("clamp")
                 psi = np.asarray(input_to_pulleys(self.geom, u_new, self.parametrisation), float)
                 psi = np.asarray(self.backlash.apply(psi, period), dtype=float)
                 # axial stage from the estimated p_z after this increment
                 from rads_core.kinematics import input_to_tip as _tip
 
-                pz = float(_tip(self.geom, est.u + a_applied, self.parametrisation)[2])
+                pz = float(_tip(self.geom, est.u + a_eff, self.parametrisation)[2])
                 z_stage = stage_setpoint(self.geom, pz)
                 q_cmd = np.array([psi[0], psi[1], z_stage])
                 if not np.all(np.isfinite(q_cmd)):
@@ -890,9 +896,13 @@ class ControlService:
                     self.actuators.servo_jp(q_cmd)
                     self._q_sent = q_cmd
                     self._u_cmd = u_new
-                    self._a_prev = a_applied.copy()
+                    self._a_prev = a_eff.copy()
         else:
             self._a_prev = np.zeros(2)
+            if sup.mode in (Mode.ESTOP, Mode.FAULT) and self._k % 10 == 0:
+                # repeat the disable: a drive whose link was down at the fault could not be
+                # told MO=0 then; tell it once the link is back (issue 7, [S])
+                self._safe_disable()
         timer.mark("actuate")
 
         # --- predict to the next step with what was commanded
@@ -901,6 +911,25 @@ class ControlService:
                       det=det if new else self._last_det, ref=ref_all[0], rd=rd[0],
                       valve=valve[0] if s.valve_enabled else None, out=out, clamped=clamped,
                       q_cmd=q_cmd, gated=gated)
+
+    @staticmethod
+    def _gain(est: Any) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """The EKF's increment gain ``I + G`` and its inverse; identity when it is missing,
+        non-finite, far from identity (any entry of G beyond 0.3) or ill-conditioned."""
+        g = getattr(est, "gain", None)
+        eye = np.eye(2)
+        if g is None:
+            return eye, eye
+        g = np.asarray(g, dtype=float)
+        if g.shape != (2, 2) or not np.all(np.isfinite(g)) or np.max(np.abs(g - eye)) > 0.3:
+            return eye, eye
+        try:
+            inv = np.linalg.inv(g)
+        except np.linalg.LinAlgError:
+            return eye, eye
+        if not np.all(np.isfinite(inv)) or np.linalg.cond(g) > 3.0:
+            return eye, eye
+        return g, inv
 
     def _estimate_at(self, step: int) -> NDArray[np.float64] | None:
         for st, p in reversed(self._est_hist):

@@ -37,8 +37,7 @@ def _add_common(p: argparse.ArgumentParser, *, compare: bool = False) -> None:
 def _progress(total: int, desc: str) -> Any:
     from tqdm import tqdm
 
-    return tqdm(total=total, desc=desc, file=sys.stderr, unit="rep", leave=False,
-                disable=None)
+    return tqdm(total=total, desc=desc, file=sys.stderr, unit="rep", leave=False)
 
 
 def _check(args: argparse.Namespace) -> None:
