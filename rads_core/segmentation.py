@@ -18,7 +18,8 @@ Pipeline (paper Fig. 4 b-d, Algorithm 2):
    (III) evaluation: the acceptable model with the largest consensus is kept. With
    ``early_stop = p > 0`` the hypotheses are evaluated chunk by chunk and the loop ends once
    ``log(1 - p) / log(1 - w^3)`` hypotheses were evaluated, ``w`` being the best consensus's
-   inlier fraction (adaptive RANSAC); ``early_stop = 0`` evaluates all ``n`` (the paper).
+   inlier fraction (adaptive RANSAC; for local sampling ``w^3`` becomes ``w w_b^2`` with
+   ``w_b`` the fraction in the sampling block); ``early_stop = 0`` evaluates all ``n``.
 
 4. Refinement: geometric least squares (Gauss-Newton on ``||x - c|| - r``) on the inliers,
    re-collecting the inliers of the refined circle, ``refine_iterations`` rounds (sub-pixel).
@@ -105,6 +106,9 @@ class Detection:
         Number of Canny edge points in the searched region.
     ransac_px : tuple of 3 float or None
         The best RANSAC circle ``(x, y, r)`` [px] before the least-squares refinement.
+    hypotheses : int
+        RANSAC hypotheses evaluated (all attempts; fewer than ``iterations`` per attempt
+        with ``early_stop``).
     """
 
     found: bool
@@ -120,6 +124,7 @@ class Detection:
     window: bool = False
     edge_points: int = 0
     ransac_px: tuple[float, float, float] | None = None
+    hypotheses: int = 0
 
 
 def as_gray_u8(image: ArrayLike) -> NDArray[np.uint8]:
@@ -324,7 +329,10 @@ def _ransac(
     img_w: int,
     rng: np.random.Generator,
 ) -> tuple[str, tuple[float, float, float] | None, int, float]:
-    """Algorithm 2 over all hypotheses at once. Returns (reason, model, inliers, coverage)."""
+    """Algorithm 2 over all hypotheses at once.
+
+    Returns ``(reason, model (cx, cy, r) or None, hypotheses evaluated, coverage)``.
+    """
     n = cfg.iterations
     m = pts.shape[0]
     tol = cfg.inlier_tolerance_px
@@ -353,7 +361,7 @@ def _ransac(
         # the transducer-facing half must lie inside the image
         ok &= (cy - r >= -0.5) & (cx - r >= -0.5) & (cx + r <= img_w - 0.5)
     if not ok.any():
-        return ("radius out of band" if not band_ok.any() else "no consensus"), None, 0, 0.0
+        return ("radius out of band" if not band_ok.any() else "no consensus"), None, n, 0.0
     hyp_index = np.flatnonzero(ok)  # hypothesis number of each candidate
     cx, cy, r = cx[ok], cy[ok], r[ok]
     # cost C(m_c, x_c) only against the points of the block that can hold the circle
@@ -377,6 +385,7 @@ def _ransac(
     seg_len = np.column_stack([k0, k1]).ravel()  # two index ranges per candidate
     seg_start = np.column_stack([g0, g1]).ravel()
     best_j, best_k, best_cov = -1, -1, 0.0
+    evaluated = n
     for s_, e_ in zip(bounds[:-1], bounds[1:], strict=True):
         s, e = int(s_), int(e_)
         ncand = e - s
@@ -426,14 +435,21 @@ def _ransac(
                 best_j, best_k, best_cov = int(score[k]), s + k, float(cov[k])
         if cfg.early_stop > 0 and best_j > 0:
             # adaptive termination (Hartley & Zisserman, alg. 4.5): with inlier fraction w an
-            # all-inlier triple is drawn within log(1 - p) / log(1 - w^3) hypotheses
-            w3 = min(best_j / m, 1.0) ** 3
+            # all-inlier triple is drawn within log(1 - p) / log(1 - w^3) hypotheses; the
+            # local sampler draws the 2nd and 3rd point in the block (fraction w_b there)
+            w = min(best_j / m, 1.0)
+            if cfg.sampling == "local":
+                w_b = min(best_j / max(int(kk[best_k]), 1), 1.0)
+                w3 = w * w_b * w_b
+            else:
+                w3 = w**3
             needed = 0.0 if w3 >= 1.0 else math.log(1.0 - cfg.early_stop) / math.log1p(-w3)
             if hyp_index[e - 1] + 1 >= needed:
+                evaluated = int(hyp_index[e - 1]) + 1
                 break
     if best_k < 0:
-        return "no consensus", None, 0, 0.0
-    return "", (float(cx[best_k]), float(cy[best_k]), float(r[best_k])), best_j, best_cov
+        return "no consensus", None, evaluated, 0.0
+    return "", (float(cx[best_k]), float(cy[best_k]), float(r[best_k])), evaluated, best_cov
 
 
 def _edge_normals(
@@ -579,6 +595,7 @@ def segment_tip(
     ]
 
     last = Detection(False, reason="no edges")
+    hypotheses = 0
     for r0, r1, c0, c1, box, is_window in attempts:
         # blur and edges on the region (with a margin so borders do not make edges)
         br0, br1 = max(0, r0 - margin), min(h, r1 + margin)
@@ -607,7 +624,8 @@ def segment_tip(
         if n_edges > seg_cfg.max_edge_points:
             sel = rng.choice(n_edges, seg_cfg.max_edge_points, replace=False)
             pts, pnorm = all_pts[sel], normals[sel]
-        reason, model, _, cov = _ransac(pts, pnorm, seg_cfg, r_lo, r_hi, box, w, rng)
+        reason, model, evaluated, cov = _ransac(pts, pnorm, seg_cfg, r_lo, r_hi, box, w, rng)
+        hypotheses += evaluated
         t3 = time.perf_counter()
         timings["ransac"] += t3 - t2
         if model is None:
@@ -656,7 +674,7 @@ def segment_tip(
             Detection(
                 True, x_px=cx, y_px=cy, radius_px=r, x_m=float(xy[0]), y_m=float(xy[1]),
                 inliers=int(inl.shape[0]), confidence=conf, reason="", window=is_window,
-                edge_points=n_edges, ransac_px=model,
+                edge_points=n_edges, ransac_px=model, hypotheses=hypotheses,
             )
         )
     return done(last)

@@ -251,3 +251,15 @@ def test_wrong_pixel_spacing_reports_radius_out_of_band(renderer: UltrasoundRend
     det = segment_tip(img, SEG, us_wrong, R_SHEATH)
     assert not det.found and det.reason == "radius out of band"
     assert det.radius_px == pytest.approx(truth.radius_px, abs=3.0)
+
+
+def test_early_stop_gives_the_same_answer_with_fewer_hypotheses(renderer: UltrasoundRenderer) -> None:
+    img, truth = renderer.render([0.001, 0.003], rng=np.random.default_rng(13))
+    full = segment_tip(img, dataclasses.replace(SEG, early_stop=0.0), US, R_SHEATH,
+                       window_center_px=truth.tip_px)
+    early = segment_tip(img, dataclasses.replace(SEG, early_stop=0.999), US, R_SHEATH,
+                        window_center_px=truth.tip_px)
+    assert full.found and early.found and full.window and early.window
+    assert np.hypot(full.x_px - early.x_px, full.y_px - early.y_px) < 0.2
+    assert full.ransac_px is not None and len(full.ransac_px) == 3
+    assert full.hypotheses == SEG.iterations > early.hypotheses > 0
