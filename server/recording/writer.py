@@ -770,6 +770,7 @@ class SessionRecorder:
                 d = g[s.name]
                 d.resize((n0 + n,))
                 d[n0:] = col
+                _yield_gil()
         images = [(i, p) for i, p in enumerate(pending) if p.image is not None]
         m0 = self._frames
         if images and f["frames/images"].shape[1:] != images[0][1].image.shape:  # type: ignore[union-attr]
@@ -784,6 +785,7 @@ class SessionRecorder:
                 raw = p.image.tobytes()
                 chunk = zlib.compress(raw, self.compression_level) if self.compression_level else raw
                 di.id.write_direct_chunk((m0 + k, 0, 0), chunk, 0)
+                _yield_gil()
             for name, vals in (
                 ("t", [p.frame_t for _, p in images]),
                 ("t_exposure", [p.frame_exposure for _, p in images]),
@@ -866,6 +868,16 @@ class SessionRecorder:
                 f.attrs["end_time_utc"] = _dt.datetime.now(_dt.UTC).isoformat()
         except OSError as exc:
             self._error = f"cannot finalise {self.path}: {exc}"
+
+
+def _yield_gil() -> None:
+    """Let a waiting thread (the control loop) take the GIL now.
+
+    h5py calls hold the GIL; a thread that wants it otherwise waits up to the interpreter's
+    switch interval (5 ms) before CPython forces a switch. ``sleep(0)`` releases it at once,
+    so the writer never holds the GIL for more than one HDF5 call at a time.
+    """
+    time.sleep(0)
 
 
 def _as_float(v: Any) -> float:
