@@ -301,3 +301,10 @@ def test_stall_guard_raises_only_after_the_timeout() -> None:
     t[0] = 2.6
     with pytest.raises(FrameStall, match=r"grabber stalled: no new frame for 1\.10 s \(limit 1 s\); last error: read failed"):
         guard.latest()
+    t[0] = 3.0
+    assert guard.latest() is src.frame  # reported once per stall
+    src.frame = Frame(np.zeros((2, 2), np.uint8), 3.0, 1)
+    assert guard.latest() is src.frame  # a new frame re-arms the guard
+    t[0] = 4.5
+    with pytest.raises(FrameStall):
+        guard.latest()

@@ -52,6 +52,7 @@ class StallGuard:
         self._clock = clock
         self._last_index: int | None = None
         self._last_new = clock()
+        self._reported = False
 
     def latest(self) -> Frame | None:
         """The source's newest frame.
@@ -60,13 +61,18 @@ class StallGuard:
         ------
         FrameStall
             No new frame for ``stall_timeout`` seconds (names the device and its last error).
+            Raised once per stall: afterwards the old frame is returned again (the loop is in
+            its fault state by then, and its frame-timeout hold still applies after a reset)
+            until a new frame re-arms the guard.
         """
         frame = self.source.latest()
         now = self._clock()
         if frame is not None and frame.index != self._last_index:
             self._last_index = frame.index
             self._last_new = now
-        elif now - self._last_new > self.stall_timeout:
+            self._reported = False
+        elif now - self._last_new > self.stall_timeout and not self._reported:
+            self._reported = True
             err = getattr(self.source, "error", None) or getattr(self.source, "last_error", None)
             raise FrameStall(
                 f"{self.name} stalled: no new frame for {now - self._last_new:.2f} s "
