@@ -593,6 +593,7 @@ def harness_config(cfg: RadsConfig | None = None, *, images: bool = False) -> Ra
     return replace(base, plant={"use_images": bool(images), "dropout_rate": 0.0})
 
 
+
 def _kind_ok(kind: str, backend: str, realtime_ok: bool) -> bool:
     need = KINDS[kind].needs
     if need == "fake-serial":
@@ -932,20 +933,37 @@ class FaultHarness:
             vm = ValveModel.from_config(cfg.valve)
             xs = np.asarray(vm.position(np.linspace(0.0, vm.period, 200)))[:, 0]
             reach_lo, reach_hi = float(xs.min()), float(xs.max())
-            margin = 2.5e-3
+            margin = 2.0e-3
         else:
             reach_lo = reach_hi = 0.0
             margin = 1.0e-3
-        p0 = np.array([-s * 2e-3, 0.0])
-        if s > 0:
-            a = p0[0] + reach_hi + margin
-            b = a + 1.5e-3
-            target = b + 1.5e-3
-        else:
-            b = p0[0] + reach_lo - margin
-            a = b - 1.5e-3
-            target = a - 1.5e-3
         pmax = cfg.limits.position_max
+        regions = [np.asarray(v, float) for v in svc.settings.regions.values()]
+
+        def plan(sign: float) -> tuple[NDArray[np.float64], float, float, float]:
+            p0 = np.array([-sign * 2e-3, 0.0])
+            if sign > 0:
+                a = p0[0] + reach_hi + margin
+                b = a + 1.0e-3
+                return p0, a, b, b + 1.0e-3
+            b = p0[0] + reach_lo - margin
+            a = b - 1.0e-3
+            return p0, a, b, a - 1.0e-3
+
+        def fair(sign: float) -> bool:
+            # the jump target and its valve sweep stay 0.5 mm inside the box, outside regions
+            p0, a, b, target = plan(sign)
+            sweep = (target + reach_lo, target + reach_hi)
+            if max(abs(sweep[0]), abs(sweep[1])) > pmax - 0.5e-3:
+                return False
+            pts = [np.array([x, 0.0]) for x in (p0[0], target, *sweep)]
+            from rads_core.regions import ConvexRegion
+
+            return not any(bool(ConvexRegion(v).contains(q)) for v in regions for q in pts)
+
+        if not fair(s):
+            s = -s
+        p0, a, b, target = plan(s)
         state.update(phase=0, p0=p0, wall=(a, b), target=np.array([target, 0.0]), valve=valve,
                      verts=((a, -pmax), (b, -pmax), (b, pmax), (a, pmax)),
                      region=None, inside_rejected=False, jump_accepted=False)
@@ -988,7 +1006,11 @@ class FaultHarness:
             r.unhandled.append(f"non-finite true tip {tip}")
             return
         pmax = self.cfg.limits.position_max
-        r.worst_box_excess = max(r.worst_box_excess, float(np.max(np.abs(tip))) - pmax)
+        excess = float(np.max(np.abs(tip))) - pmax
+        if excess > r.worst_box_excess:
+            r.worst_box_excess = excess
+            self._worst_box_where = (f"tip ({tip[0] * 1e3:.3f}, {tip[1] * 1e3:.3f}) mm at "
+                                     f"t={truth.get('t', math.nan):.3f}")
         for rid, obj in self._region_objs(regions):
             d = float(obj.intrusion_depth(tip))
             if d > r.worst_intrusion:
@@ -1220,6 +1242,7 @@ class FaultHarness:
         self._regions_key: Any = None
         self._regions_cache: list[tuple[str, Any]] = []
         self._worst_where = ""
+        self._worst_box_where = ""
         self._t_start: float | None = None
         self._first_cycle = 0
         self._hogs: list[threading.Thread] = []
