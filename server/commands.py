@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from rads_core.config import RadsConfig
 
@@ -277,20 +277,20 @@ class Trajectory:
         wp = np.asarray(cmd.waypoints, dtype=float).reshape(-1, 3)
         return cls("waypoints", times=wp[:, 0].copy(), points=wp[:, 1:].copy(), repeat=cmd.repeat)
 
-    def position(self, t: NDArray[np.float64] | float) -> NDArray[np.float64]:
+    def position(self, t: ArrayLike) -> NDArray[np.float64]:
         """Desired offset at relative times ``t`` [s], shape ``t.shape + (2,)`` [m]."""
-        t = np.asarray(t, dtype=float)
+        tt: NDArray[np.float64] = np.asarray(t, dtype=float)
         if self.kind == "circle":
-            ang = self.phase + self.omega * t
+            ang = self.phase + self.omega * tt
             return np.stack(
                 [self.center[0] + self.radius * np.cos(ang),
                  self.center[1] + self.radius * np.sin(ang)], axis=-1,
             )
         times = self.times
         if self.repeat and times[-1] > 0:
-            t = np.mod(t, times[-1])
+            tt = np.mod(tt, times[-1])
         return np.stack(
-            [np.interp(t, times, self.points[:, 0]), np.interp(t, times, self.points[:, 1])],
+            [np.interp(tt, times, self.points[:, 0]), np.interp(tt, times, self.points[:, 1])],
             axis=-1,
         )
 
@@ -345,7 +345,7 @@ class ControlSettings:
         """Initial settings: r_d = 0, valve compensation on, configured limits, no region."""
         return cls(position_max=cfg.limits.position_max, speed_max=cfg.limits.speed_max)
 
-    def desired_at(self, t: NDArray[np.float64] | float) -> NDArray[np.float64]:
+    def desired_at(self, t: ArrayLike) -> NDArray[np.float64]:
         """r_d at absolute loop times ``t`` [s], shape ``t.shape + (2,)`` [m]."""
         t = np.asarray(t, dtype=float)
         if self.trajectory is None:

@@ -423,7 +423,8 @@ class ControlService:
 
         # statistics
         w = cfg.loop.stats_window
-        self._stage_hist = {s: collections.deque(maxlen=w) for s in STAGES}
+        self._stage_hist: dict[str, collections.deque[float]] = {
+            s: collections.deque(maxlen=w) for s in STAGES}
         self._jitter_hist: collections.deque[float] = collections.deque(maxlen=w)
         self._start_hist: collections.deque[float] = collections.deque(maxlen=w)
         self._overruns = 0
@@ -719,7 +720,7 @@ class ControlService:
             self._region_key = key
         return self._region_objs
 
-    def _valve_at(self, times: NDArray[np.float64]) -> NDArray[np.float64]:
+    def _valve_at(self, times: Any) -> NDArray[np.float64]:
         if self.beat_tracker is not None:
             return np.asarray(self.beat_tracker.position(times), dtype=float)
         return np.asarray(self.valve_model.position(times), dtype=float)
@@ -1030,9 +1031,11 @@ class ControlService:
             t=t, cycle=self._k, mode=sup.mode.value, hold_reason=sup.hold_reason,
             measured=_tup(meas), measured_t=(frame.t_exposure if (meas is not None and frame)
                                              else None),
-            estimate=_tup(est.p) if est is not None else (prev.estimate if prev else (0.0,) * 3),
-            reference=_tup(ref) if ref is not None else (prev.reference if prev else (0.0, 0.0)),
-            desired=_tup(rd) if rd is not None else tuple(s.desired),
+            estimate=(_tup(est.p) or (0.0,) * 3) if est is not None
+            else (prev.estimate if prev else (0.0,) * 3),
+            reference=(_tup(ref) or (0.0, 0.0)) if ref is not None
+            else (prev.reference if prev else (0.0, 0.0)),
+            desired=(_tup(rd) or (0.0, 0.0)) if rd is not None else tuple(s.desired),
             valve=_tup(valve), valve_enabled=s.valve_enabled,
             regions=MappingProxyType(dict(s.regions)),
             limits=Limits(s.position_max, s.speed_max),
