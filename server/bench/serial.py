@@ -12,6 +12,10 @@
    without a client and with a pyigtl client connected, and how many TRANSFORM/IMAGE
    messages a client received at the loop rate.
 
+3. ``--loop S``: the whole control loop in real time for ``S`` seconds on ``--backend
+   fake-serial`` (rendered + segmented frames), tracking the 6 mm / 2 mm/s circle: loop rate,
+   jitter, cycle and ``actuate`` stage p50/p99 and the error against the true tip (after 2 s).
+
 Timings on a shared machine vary; the load average is printed with them.
 """
 
@@ -106,6 +110,48 @@ def bench_igtl(cfg: Any, cycles: int, period: float) -> dict[str, Any]:
     return out
 
 
+def bench_loop(cfg: Any, seconds: float) -> dict[str, Any]:
+    """Real-time control loop on the fake-serial backend tracking the paper's circle."""
+    from server.backends import build_fake_serial_backend
+    from server.clock import MonotonicClock
+    from server.commands import SetTrajectory, SetValveCompensation, Start
+    from server.loop import ControlService
+
+    clock = MonotonicClock()
+    backend = build_fake_serial_backend(cfg, clock)
+    svc = ControlService(cfg, backend.actuators, backend.frames, clock=clock, beats=backend.beats,
+                         truth=backend.truth)
+    errors: list[float] = []
+    actuate: list[float] = []
+    total: list[float] = []
+    modes: set[str] = set()
+
+    def on(snap: Any) -> None:
+        modes.add(snap.mode)
+        ms = snap.loop_stats.stage_ms
+        actuate.append(ms.get("actuate", float("nan")) * 1e-3)
+        total.append(ms.get("total", float("nan")) * 1e-3)
+        if snap.truth is not None and snap.mode == "tracking" and snap.cycle * cfg.loop.period > 2.0:
+            errors.append(float(np.hypot(*(np.asarray(snap.truth["tip"][:2]) - np.asarray(snap.desired)))))
+
+    svc.add_listener(on)
+    for c in (SetValveCompensation(False), SetTrajectory("circle", radius=0.006, speed=0.002), Start(source="bench")):
+        svc.submit(c)
+    try:
+        svc.start()
+        time.sleep(seconds)
+        snap = svc.snapshot()
+    finally:
+        svc.stop()
+        backend.close()
+    stats = snap.loop_stats
+    return {"seconds": seconds, "cycles": snap.cycle, "modes": sorted(modes), "rate_hz": stats.rate,
+            "jitter_p99_ms": stats.jitter_p99 * 1e3, "overruns": stats.overruns,
+            "cycle": _pct([v for v in total if np.isfinite(v)]),
+            "actuate": _pct([v for v in actuate if np.isfinite(v)]),
+            "eps_true_mm": float(np.mean(errors) * 1e3) if errors else float("nan"), "faults": list(snap.faults)}
+
+
 @guarded
 def _main(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
@@ -131,6 +177,14 @@ def _main(args: argparse.Namespace) -> int:
         s = g["bridge_stats"]
         print(f"  sent {s['sent_transforms']} TRANSFORM + {s['sent_images']} IMAGE, "
               f"discarded unsent {s['discarded_unsent']}, errors {s['errors']}")
+    if args.loop > 0:
+        res["loop"] = lp = bench_loop(cfg, args.loop)
+        print(f"control loop on fake-serial, real time {lp['seconds']:g} s, circle 6 mm @ 2 mm/s, images:")
+        print(f"  {lp['cycles']} cycles, modes {lp['modes']}, rate {lp['rate_hz']:.2f} Hz, jitter p99 "
+              f"{lp['jitter_p99_ms']:.2f} ms, overruns {lp['overruns']}")
+        print(f"  cycle p50 {lp['cycle']['p50_ms']:.2f} ms p99 {lp['cycle']['p99_ms']:.2f} ms; actuate (serial) "
+              f"p50 {lp['actuate']['p50_ms']:.2f} ms p99 {lp['actuate']['p99_ms']:.2f} ms")
+        print(f"  mean error vs true tip after 2 s: {lp['eps_true_mm']:.3f} mm; faults {lp['faults'] or 'none'}")
     if args.json:
         with open(args.json, "w", encoding="utf-8") as fh:
             json.dump(res, fh, indent=2)
@@ -147,6 +201,8 @@ def register(bench_sub: argparse._SubParsersAction) -> None:
     p.add_argument("--baud", type=int, default=None, help="baud for the wire-time estimate (default: config)")
     p.add_argument("--igtl-cycles", type=int, default=100, help="publishes per OpenIGTLink case (default 100)")
     p.add_argument("--no-igtl", action="store_true", help="skip the OpenIGTLink part")
+    p.add_argument("--loop", type=float, default=0.0, metavar="S",
+                   help="also run the real-time loop on fake-serial for S seconds (default: skip)")
     p.add_argument("--json", metavar="OUT", default=None, help="also write the figures as JSON")
     add_config_argument(p)
     p.set_defaults(func=_main)
