@@ -204,7 +204,7 @@ class UltrasoundConfig(_Section):
     delay: float = param(0.2, 0.0, 2.0, doc="exposure-to-memory latency [s]")
     slice_thickness: float = param(0.001, 1e-4, 0.01, doc="elevational slice thickness [m]")
     depth: float = param(0.04, 0.005, 0.3, doc="imaging depth [m]; rows deeper than this are black")
-    smear_time: float = param(0.02, 0.0, 0.5, doc="effective exposure time of motion smear [s] (synthetic frames)")
+    smear_time: float = param(0.04, 0.0, 0.5, doc="effective exposure time of motion smear [s] (synthetic frames)")
     fade_speed: float = param(0.02, 1e-4, 1.0, doc="tip speed at which the sheath echo is at half contrast [m/s]")
     clutter_blobs: float = param(6.0, 0.0, 100.0, doc="mean number of bright clutter blobs per synthetic frame")
     clutter_lines: float = param(3.0, 0.0, 100.0, doc="mean number of clutter line segments per synthetic frame")
@@ -485,6 +485,7 @@ class IgtlConfig(_Section):
     SECTION = "igtl"
     enabled: bool = param(False, doc="publish on OpenIGTLink")
     port: int = param(18944, 1, 65535, doc="OpenIGTLink server port")
+    host: str = param("127.0.0.1", doc="bind address of the OpenIGTLink server (0.0.0.0: all interfaces, for Slicer on another machine)")
     tip_device: str = param("SheathTipToProbe", doc="TRANSFORM device name")
     image_device: str = param("Image_Reference", doc="IMAGE device name")
 

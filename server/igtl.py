@@ -350,12 +350,12 @@ def attach_igtl(cfg: Any, service: Any, *, host: str | None = None, port: int | 
     Parameters
     ----------
     cfg : RadsConfig
-        ``[igtl]`` (enabled, port, device names), ``[ultrasound]``, ``[geometry]``.
+        ``[igtl]`` (enabled, host, port, device names), ``[ultrasound]``, ``[geometry]``.
     service : server.loop.ControlService
         Gets :meth:`IgtlBridge.publish_snapshot` as a listener (called from the loop thread;
         it only fills the newest-only slot).
     host : str, optional
-        Bind address (default ``[server] host``).
+        Bind address (default ``[igtl] host``).
     port : int, optional
         Override ``[igtl] port`` (0: a free port).
 
@@ -372,7 +372,7 @@ def attach_igtl(cfg: Any, service: Any, *, host: str | None = None, port: int | 
     if not cfg.igtl.enabled:
         return None
     bridge = IgtlBridge(cfg.igtl, cfg.ultrasound, SheathGeometry.from_config(cfg.geometry),
-                        host=cfg.server.host if host is None else host, port=port)
+                        host=cfg.igtl.host if host is None else host, port=port)
     service.add_listener(bridge.publish_snapshot)
     return bridge
 
