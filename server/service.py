@@ -140,6 +140,9 @@ def bind_socket(host: str, port: int, what: str) -> socket.socket:
             f"{what} port {port} on {host} is not available ({exc.strerror or exc}); "
             f"is another rads serve running? choose another with --{what.replace(' ', '-')}-port"
         ) from None
+    # Accepted connections inherit TCP_NODELAY: without it a response written in two
+    # segments waits for the client's delayed ACK (~40 ms per request).
+    sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
     sock.listen(128)
     sock.set_inheritable(True)
     return sock

@@ -43,8 +43,10 @@ def artifacts_dir() -> Path:
 def console():
     cfg = replace(RadsConfig(), plant={"dropout_rate": 0.0})
     service, backend = build_service(cfg, seed=3)
+    # realtime=False: no real-time scheduling inside the test session (timing is measured
+    # by `rads bench console`, not by tests)
     proc = ConsoleProcess(service, cfg, token=TOKEN, api_port=0, console_port=0,
-                          on_close=backend.close)
+                          on_close=backend.close, realtime=False)
     proc.start()
     try:
         yield proc

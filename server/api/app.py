@@ -221,8 +221,10 @@ def create_app(
         }]})
 
     # ------------------------------------------------------------------ reads
+    # Reads are ``async``: they only take the lock-free snapshot and a cached conversion,
+    # so they run on the event loop without a thread-pool hop (fewer GIL hand-offs).
     @app.get("/api/health", response_model=s.HealthOut, tags=["state"])
-    def health() -> s.HealthOut:
+    async def health() -> s.HealthOut:
         """Liveness: the loop's mode and cycle counter (always open)."""
         snap = service.snapshot()
         running = bool(getattr(service, "running", True))
@@ -234,13 +236,13 @@ def create_app(
         )
 
     @app.get("/api/state", response_model=s.StateOut, dependencies=read, tags=["state"])
-    def get_state() -> Response:
+    async def get_state() -> Response:
         """The newest loop snapshot in millimetres (see the schema)."""
         _, _, text = cache.get()
         return Response(text, media_type="application/json")
 
     @app.get("/api/info", dependencies=read, tags=["state"])
-    def info() -> dict[str, Any]:
+    async def info() -> dict[str, Any]:
         """Static facts the dashboard needs: image geometry, period, console URL."""
         us = cfg.ultrasound
         return {
@@ -252,7 +254,7 @@ def create_app(
         }
 
     @app.get("/api/regions", response_model=list[s.RegionOut], dependencies=read, tags=["regions"])
-    def get_regions() -> list[dict[str, Any]]:
+    async def get_regions() -> list[dict[str, Any]]:
         """The forbidden regions now active in the loop."""
         return regions_list(getattr(service.snapshot(), "regions", {}) or {})
 
