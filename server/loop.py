@@ -43,6 +43,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+import rads_core.kinematics as _kin
+import rads_core.plant as _plant
+import rads_core.segmentation as _seg
+import rads_core.ultrasound as _us
 from rads_core.config import RadsConfig
 from rads_core.hardware import Actuators, BeatSource, DriveFault, Frame, FrameSource
 
@@ -726,10 +730,10 @@ class ControlService:
         return np.asarray(self.valve_model.position(times), dtype=float)
 
     def _cycle(self, t: float, timer: _Timer) -> None:
-        from rads_core.kinematics import input_to_pulleys
-        from rads_core.plant import stage_setpoint
-        from rads_core.segmentation import segment_tip
-        from rads_core.ultrasound import px_from_m
+        input_to_pulleys = _kin.input_to_pulleys
+        stage_setpoint = _plant.stage_setpoint
+        segment_tip = _seg.segment_tip
+        px_from_m = _us.px_from_m
 
         sup = self.supervisor
         sup.set_time(t, self._k)
@@ -883,9 +887,7 @@ class ControlService:
                 psi = np.asarray(input_to_pulleys(self.geom, u_new, self.parametrisation), float)
                 psi = np.asarray(self.backlash.apply(psi, period), dtype=float)
                 # axial stage from the estimated p_z after this increment
-                from rads_core.kinematics import input_to_tip as _tip
-
-                pz = float(_tip(self.geom, est.u + a_eff, self.parametrisation)[2])
+                pz = float(_kin.input_to_tip(self.geom, est.u + a_eff, self.parametrisation)[2])
                 z_stage = stage_setpoint(self.geom, pz)
                 q_cmd = np.array([psi[0], psi[1], z_stage])
                 if not np.all(np.isfinite(q_cmd)):
@@ -924,11 +926,12 @@ class ControlService:
         g = np.asarray(g, dtype=float)
         if g.shape != (2, 2) or not np.all(np.isfinite(g)) or np.max(np.abs(g - eye)) > 0.3:
             return eye, eye
-        try:
-            inv = np.linalg.inv(g)
-        except np.linalg.LinAlgError:
+        det = g[0, 0] * g[1, 1] - g[0, 1] * g[1, 0]
+        if not abs(det) > 1e-9:
             return eye, eye
-        if not np.all(np.isfinite(inv)) or np.linalg.cond(g) > 3.0:
+        inv = np.array([[g[1, 1], -g[0, 1]], [-g[1, 0], g[0, 0]]]) / det
+        # Frobenius condition number (>= the 2-norm one) kept small
+        if float(np.sqrt((g * g).sum() * (inv * inv).sum())) > 6.0:
             return eye, eye
         return g, inv
 
