@@ -37,8 +37,11 @@ reverberation band, faint tissue structure, depth attenuation) + bright sheath a
 transducer-facing half of the tip cross-section + acoustic shadow behind it + reverberation
 (comet tail) dashes inside the shadow + random clutter blobs and short lines + Rayleigh
 speckle + per-frame gain and contrast. The tip echo is smeared along the motion direction in
-proportion to the tip speed and fades with speed (half contrast at ``fade_speed``) and with the
-out-of-plane distance (Gaussian beam profile whose FWHM is ``slice_thickness``). The renderer
+proportion to the tip speed (over ``smear_time``) and fades with speed (one-way factor
+``1 / (1 + (v / fade_speed)^4)``) and with the out-of-plane distance (one-way Gaussian beam
+profile whose FWHM is ``slice_thickness``); the echo amplitude is the square of the product
+(pulse-echo). With the defaults the tip is found reliably up to about 25 mm/s and 0.7 mm out
+of plane, and lost above about 30 mm/s or 0.8 mm. The renderer
 precomputes its speckle bank once; every random draw per frame comes from the generator passed
 in, so a seeded generator reproduces a frame exactly. It does no I/O.
 """
@@ -140,7 +143,8 @@ class FrameTruth:
     sheath_visible : bool
         Whether the sheath was drawn at all.
     visibility : float
-        Echo contrast factor in [0, 1] after speed and out-of-plane fading (0 when not drawn).
+        One-way contrast factor in [0, 1] after speed and out-of-plane fading (0 when not
+        drawn); the echo amplitude is ``visibility**2`` (pulse-echo).
     out_of_plane_m : float
         Distance of the tip cross-section from the image plane [m].
     speed_m_s : float
@@ -290,8 +294,10 @@ class UltrasoundRenderer:
             kern = np.zeros((k_len, k_len), np.float32)
             hc = k_len // 2
             ux, uy = velocity_px / smear
-            p1 = (int(round(hc - ux * smear / 2)), int(round(hc - uy * smear / 2)))
-            p2 = (int(round(hc + ux * smear / 2)), int(round(hc + uy * smear / 2)))
+            # symmetric about the kernel centre: the smear does not move the echo's centroid
+            ddx, ddy = int(round(ux * smear / 2)), int(round(uy * smear / 2))
+            p1 = (hc - ddx, hc - ddy)
+            p2 = (hc + ddx, hc + ddy)
             cv2.line(kern, p1, p2, 1.0, 1)
             kern /= max(float(kern.sum()), 1e-6)
             level = cv2.filter2D(level.astype(np.float32), -1, kern)
@@ -394,8 +400,11 @@ class UltrasoundRenderer:
             visibility = fade_z * fade_v
             if visibility > 1e-3:
                 smear_px = np.array([vel_xy[0], -vel_xy[1]]) * cfg.smear_time / cfg.pixel_spacing
-                amp_db = _SHEATH_DB + float(self._atten_db[int(np.clip(cy, 0, h - 1))]) + 20.0 * math.log10(
-                    visibility
+                # pulse-echo: the echo amplitude is visibility**2 (beam profile on transmit
+                # and receive), i.e. 40 log10(visibility) dB
+                amp_db = (
+                    _SHEATH_DB + float(self._atten_db[int(np.clip(cy, 0, h - 1))])
+                    + 40.0 * math.log10(visibility)
                 )
                 r0, c0, echo, inside = self._sheath_patch(cx, cy, amp_db, smear_px, rng)
                 n = echo.shape[0]
