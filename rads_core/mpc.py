@@ -24,8 +24,10 @@ Cost (eq. 26 / 43), ``N`` = horizon, ``N_m`` = cost_start, ``N_c`` = control_hor
         + sum_j (w1 s_j + w2 s_j^2)          (slack, L1 + small L2)
 
 with ``v_j = 0`` for ``j >= N_c`` (eq. 45, control horizon: ``a_j = a_{N_c-1}`` after it), so
-only ``a_0 .. a_{N_c-1}`` are decision variables. ``v`` is eliminated in favour of ``a``
-(``v_j = (a_j - a_{j-1}) / Ts**2``), which keeps the QP small and the Hessian constant.
+only ``a_0 .. a_{N_c-1}`` and their changes ``d_j = a_j - a_{j-1} = Ts**2 v_j`` are decision
+variables; the Hessian is constant and diagonal in ``d``, and ``a_{-1}`` enters only a
+constraint bound (not ``q``, where the paper's phi weight would put 1e6-sized entries that
+make OSQP's relative tolerances accept millimetre errors).
 
 Input weighting ``lambda``: in the paper's parametrisation ``u = [phi, kappa]`` the paper's
 values (eq. 27) ``diag(1e-2, 1e-7)`` in SI (rad, 1/m) are used (``mpc.input_weight``). For
@@ -57,9 +59,14 @@ Constraints (eqs. 23-24, 40-41, 45-48):
   feasible even when the tip or the reference starts inside a region.
 
 The slack weights (``mpc.slack_weight`` L1 [1/m], ``mpc.slack_weight_l2`` [1/m^2], on the SI
-cost) make the penalty exact: the L1 weight exceeds the constraint multipliers, which are
-about ``2 |p_j - r_j|`` per step (0.04 /m for a 20 mm tracking error), so the slack stays
-zero whenever the constraints can be met. Much larger weights only slow ADMM down.
+cost) make the penalty exact whenever the L1 weight exceeds the constraint multipliers: for
+tracking these are about ``2 |p_j - r_j|`` per step (0.04 /m at a 20 mm error) and the
+default 1 /m (a 1 mm violation costs as much as a 31 mm tracking error for one step) keeps
+the slack at zero whenever the constraints can be met. Exception: with the paper's heavy
+phi weight (``parametrisation = "arc"``), braking a phi rotation can be worth more, and the
+box may then give by up to ~0.1 mm (seen from a state rotating at the speed limit in a
+corner of the box). Much larger weights slow ADMM down (the relative
+tolerances scale with ``|q|``; an active slack's dual equals the weight).
 
 Examples
 --------
@@ -208,6 +215,8 @@ class MpcResult:
         OSQP's own setup-free run time [s].
     objective : float
         Optimal QP objective (without the constant term), NaN when not solved.
+    polished : bool
+        OSQP's polishing succeeded (active constraints hold to machine precision).
     """
 
     status: MpcStatus
@@ -226,6 +235,7 @@ class MpcResult:
     speed_scaled: bool = False
     solver_time: float = 0.0
     objective: float = float("nan")
+    polished: bool = False
 
 
 @dataclass(frozen=True)
@@ -291,9 +301,11 @@ class TipMpc:
 
     Notes
     -----
-    Decision vector ``x = [p_1..p_N (2N), a_0..a_{Nc-1} (2Nc), s_box (N), s_reg (N)]``
-    (``s_reg`` only when ``max_regions > 0``). Constraint blocks, in row order: model
-    equalities (2N), speed (2Nc), tip box (4N), region half-planes (R N), slack >= 0.
+    Decision vector ``x = [p_1..p_N (2N), a_0..a_{Nc-1} (2Nc), d_0..d_{Nc-1} (2Nc),
+    s_box (N), s_reg (N)]`` with ``d_i = a_i - a_{i-1} = Ts^2 v_i`` (``s_reg`` only when
+    ``max_regions > 0``); positions and slacks in mm. Constraint blocks, in row order:
+    increments (2Nc, ``a_{-1}`` in the bounds), model equalities (2N), speed (2Nc), tip box
+    (4N), region half-planes (R N), slack >= 0.
     The Hessian is constant; ``J_R`` enters 4N values of ``A`` and the region normals 2RN
     values; everything else changes only through ``q``, ``l``, ``u``.
     """
@@ -320,15 +332,23 @@ class TipMpc:
             mpc_cfg.input_weight if self.parametrisation == "arc" else mpc_cfg.input_weight_curvature
         )
         # Internal units: positions and slacks in millimetres, cost in mm^2 (SI cost x 1e6),
-        # so that the QP data are O(1) and OSQP's tolerances mean something; a stays SI.
-        w_eff = lam**2 / ts**4 * _MM**2  # |lambda v|^2 with v = (a_j - a_{j-1}) / Ts^2
+        # so that the QP data are O(1) and OSQP's tolerances mean something.
+        j0 = self._placeholder_jacobian()
+        # |lambda v|^2 with v = (a_j - a_{j-1}) / Ts^2 on the mm^2 cost
+        w_si = lam**2 / ts**4 * _MM**2
+        # Hook for a variable scaling a_int = S a; S = 1 because OSQP's Ruiz equilibration
+        # already does it (S = |J_R| columns or sqrt(w) changed no iteration count).
+        scale = np.ones(2)
+        self._a_scale = scale
+        w_eff = w_si / scale**2
         self._w_eff = w_eff
         self._exact_speed = mpc_cfg.speed_constraint == "exact"
 
         # ---- variable layout
         self._ip = 0
         self._ia = 2 * N
-        self._isb = self._ia + 2 * Nc
+        self._iv = self._ia + 2 * Nc  # increments of a: d_i = a_i - a_{i-1} = Ts^2 v_i
+        self._isb = self._iv + 2 * Nc
         self._isr = self._isb + N
         n = self._isr + (N if R > 0 else 0)
         self.n = n
@@ -338,21 +358,23 @@ class TipMpc:
         for j in range(Nm, N + 1):
             k = self._ip + 2 * (j - 1)
             Pd[k, k] = Pd[k + 1, k + 1] = 2.0
-        for i in range(Nc):  # sum_i (a_i - a_{i-1})' W (a_i - a_{i-1}), a_{-1} given
+        # sum_i d_i' W d_i on explicit variables d_i = a_i - a_{i-1} (a_{-1} = a_prev enters
+        # a constraint bound, not q): with the paper's phi weight the expanded form puts
+        # ~1e6 entries into q and OSQP's relative tolerances then accept millimetre errors.
+        for i in range(Nc):
             for c in range(2):
-                k = self._ia + 2 * i + c
-                Pd[k, k] += 2.0 * w_eff[c]
-                if i >= 1:
-                    km = k - 2
-                    Pd[km, km] += 2.0 * w_eff[c]
-                    Pd[k, km] -= 2.0 * w_eff[c]
-                    Pd[km, k] -= 2.0 * w_eff[c]
+                k = self._iv + 2 * i + c
+                Pd[k, k] = 2.0 * w_eff[c]
+        # Slack stays unscaled (mm): scaling it by the L1 weight keeps |q| small but makes
+        # the dual of an active slack huge, and OSQP then stalls or reports a false
+        # infeasibility when the tip starts inside a region.
+        w1 = mpc_cfg.slack_weight * _MM  # SI 1/m on a m^2 cost -> per mm on the mm^2 cost
         w2 = 2.0 * mpc_cfg.slack_weight_l2  # SI 1/m^2 on m^2 -> same number on mm^2 cost
         for k in range(self._isb, n):
             Pd[k, k] = max(w2, 1e-12)
         self._P = sparse.triu(sparse.csc_matrix(Pd), format="csc")
         self._q = np.zeros(n)
-        self._q[self._isb:] = mpc_cfg.slack_weight * _MM  # SI 1/m on a m^2 cost
+        self._q[self._isb:] = w1
         self._tracked = np.zeros(2 * N, dtype=bool)
         self._tracked[2 * (Nm - 1):] = True
 
@@ -360,9 +382,17 @@ class TipMpc:
         t = _Triplets()
         row = 0
         jac_triplets: list[int] = []
+        # increments: a_i - a_{i-1} - d_i = 0 (a_{-1} = a_prev: bounds of the first rows)
+        self._r_inc = row
+        for i in range(Nc):
+            for c in range(2):
+                t.add(row, self._ia + 2 * i + c, 1.0)
+                if i >= 1:
+                    t.add(row, self._ia + 2 * (i - 1) + c, -1.0)
+                t.add(row, self._iv + 2 * i + c, -1.0)
+                row += 1
         # model equalities: p_{j+1} - p_j - J a_{min(j, Nc-1)} = 0 (p_0 given)
         self._r_dyn = row
-        j0 = self._placeholder_jacobian()
         for j in range(N):
             ia = self._ia + 2 * min(j, Nc - 1)
             for ax in range(2):
@@ -370,7 +400,7 @@ class TipMpc:
                 if j >= 1:
                     t.add(row, self._ip + 2 * (j - 1) + ax, -1.0)
                 for c in range(2):
-                    jac_triplets.append(t.add(row, ia + c, -_MM * j0[ax, c]))
+                    jac_triplets.append(t.add(row, ia + c, -_MM * j0[ax, c] / scale[c]))
                 row += 1
         # speed: exact on p_{j+1} - p_j = J a_j (j < Nc; after Nc it repeats j = Nc-1),
         # or the paper's box on a_j (eq. 41).
@@ -433,7 +463,6 @@ class TipMpc:
             settings["time_limit"] = mpc_cfg.time_limit
         self._solver.setup(self._P, self._q, self._A, self._l, self._u, **settings)
         self._x_prev: FloatArray | None = None
-        self._cold = False
 
     # ------------------------------------------------------------------ helpers
 
@@ -461,7 +490,7 @@ class TipMpc:
             up[s:s + 2] += p0
         else:
             # eq. (41): |a| <= |Ts J^+ pdot_max| component-wise (paper's approximation)
-            bound = np.abs(np.linalg.pinv(jac) @ np.array([vmax, vmax])) / _MM
+            bound = np.abs(np.linalg.pinv(jac) @ np.array([vmax, vmax])) / _MM * self._a_scale
             lo[s:s + 2 * Nc] = np.tile(-bound, Nc)
             up[s:s + 2 * Nc] = np.tile(bound, Nc)
         up[self._r_box:self._r_reg:2] = pmax
@@ -505,7 +534,6 @@ class TipMpc:
     def reset(self) -> None:
         """Forget the previous plan (next solve starts from a cold guess)."""
         self._x_prev = None
-        self._cold = True
 
     @property
     def sparsity(self) -> tuple[tuple[int, ...], tuple[int, ...], tuple[int, ...], tuple[int, ...]]:
@@ -608,7 +636,7 @@ class TipMpc:
 
         # ---- values of A
         data = self._A_data
-        data[self._pos_jac] = np.tile(-_MM * jac.reshape(-1), self.N)
+        data[self._pos_jac] = np.tile((-_MM * jac / self._a_scale).reshape(-1), self.N)
         hp, dropped = self._halfplanes(regions, p0)
         k = len(hp)
         if k:
@@ -616,7 +644,9 @@ class TipMpc:
         # ---- q: tracking and previous increment
         q = self._q
         q[self._ip:self._ia] = np.where(self._tracked, -2.0 * _MM * ref.reshape(-1), 0.0)
-        q[self._ia:self._ia + 2] = -2.0 * self._w_eff * state.a_prev
+        a0 = self._a_scale * state.a_prev
+        self._l[self._r_inc:self._r_inc + 2] = a0
+        self._u[self._r_inc:self._r_inc + 2] = a0
         # ---- l, u
         self._set_bounds(p0, jac)
         r0 = self._r_reg
@@ -631,9 +661,11 @@ class TipMpc:
         solver = self._solver
         try:
             solver.update(q=q, l=self._l, u=self._u, Ax=data)
-            if self._cold:
-                solver.warm_start(x=np.zeros(self.n), y=np.zeros(self.m))
-                self._cold = False
+            if self._x_prev is None:
+                # cold: start from "hold still" (feasible for the model and speed rows)
+                x0 = np.zeros(self.n)
+                x0[self._ip:self._ia] = np.tile(p0 * _MM, self.N)
+                solver.warm_start(x=x0, y=np.zeros(self.m))
             res = solver.solve(raise_error=False)
         except Exception:  # noqa: BLE001 - the solver must never take the loop down
             self.reset()
@@ -648,7 +680,7 @@ class TipMpc:
             return self._fail(status, state.u, p0, t0, iters)
         self._x_prev = np.array(x)
 
-        a = x[self._ia:self._ia + 2].copy()
+        a = x[self._ia:self._ia + 2] / self._a_scale
         # exact per-axis speed on the command actually applied (removes solver tolerance)
         speed_scaled = False
         if self._exact_speed:
@@ -658,9 +690,10 @@ class TipMpc:
                 a *= vmax / step
                 speed_scaled = True
         pred = x[self._ip:self._ia].reshape(self.N, 2) / _MM
-        s_box = float(max(0.0, np.max(x[self._isb:self._isb + self.N]))) / _MM
+        s_div = _MM
+        s_box = float(max(0.0, np.max(x[self._isb:self._isb + self.N]))) / s_div
         s_reg = (
-            float(max(0.0, np.max(x[self._isr:self._isr + self.N]))) / _MM if (self.R and k) else 0.0
+            float(max(0.0, np.max(x[self._isr:self._isr + self.N]))) / s_div if (self.R and k) else 0.0
         )
         return MpcResult(
             status=status,
@@ -679,4 +712,5 @@ class TipMpc:
             speed_scaled=speed_scaled,
             solver_time=float(res.info.run_time),
             objective=float(res.info.obj_val) / _MM**2,
+            polished=int(res.info.status_polish) == 1,
         )
