@@ -351,3 +351,14 @@ def test_stream_rate_and_auth(rig):
         assert exc.value.code == 4401
         with remote.websocket_connect(f"/api/stream?rate_hz=5&token={TOKEN}") as ws:
             assert "estimated_tip_mm" in ws.receive_json()
+
+
+def test_recordings_router_is_mounted(rig, tmp_path):
+    service, _ = rig
+    app = create_app(service, token=TOKEN, recordings_dir=tmp_path)
+    with TestClient(app, client=LOOPBACK) as client:
+        r = client.get("/api/recordings")
+        assert r.status_code == 200, r.text
+        assert r.json() == []
+    with TestClient(app, client=("10.9.9.9", 1)) as remote:
+        assert remote.get("/api/recordings").status_code == 401
