@@ -233,7 +233,7 @@ class SegmentationConfig(_Section):
     coverage_bins: int = param(12, 2, 360, doc="angular bins of the transducer-facing half circle")
     min_inliers: int = param(12, 3, 100_000, doc="fewest inliers for a detection")
     min_arc_fraction: float = param(
-        0.5, 0.0, 4.0, doc="fewest inliers for a detection, as a fraction of the half circumference pi*r"
+        0.8, 0.0, 4.0, doc="fewest inliers for a detection, as a fraction of the half circumference pi*r"
     )
     refine_iterations: int = param(3, 0, 50, doc="least-squares refit/re-collect rounds on the inliers")
     early_stop: float = param(
