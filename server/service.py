@@ -150,7 +150,7 @@ def bind_socket(host: str, port: int, what: str) -> socket.socket:
 
 def build_service(
     cfg: RadsConfig, backend: str = "sim", *, clock: Any = None, seed: int | None = None,
-    controller: str = "mpc",
+    controller: str = "mpc", recorder: Any = None,
 ) -> tuple[Any, Any]:
     """A :class:`server.loop.ControlService` on the backend called ``backend``.
 
@@ -166,6 +166,8 @@ def build_service(
         Simulator seed.
     controller : str
         Controller name of the loop.
+    recorder : SessionRecorder, optional
+        Session recorder (engineer G's :mod:`server.recording`), called once per cycle.
 
     Returns
     -------
@@ -180,7 +182,7 @@ def build_service(
     be = backends.build_backend(backend, cfg, clock, seed)
     try:
         service = ControlService(cfg, be.actuators, be.frames, clock=clock, beats=be.beats,
-                                 truth=be.truth, controller=controller)
+                                 truth=be.truth, controller=controller, recorder=recorder)
     except BaseException:
         be.close()
         raise

@@ -34,6 +34,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="viser 3D console port (default: [server].console_port, 8080)")
     p.add_argument("--no-console", action="store_true", help="do not start the 3D console")
     p.add_argument("--seed", type=int, default=None, help="simulator seed (default: [plant].seed)")
+    p.add_argument("--record", action="store_true",
+                   help="record the session to [recording].directory (also when [recording].enabled)")
     p.add_argument("--no-realtime", action="store_true",
                    help="do not raise the loop thread's priority (SCHED_FIFO when permitted)")
     p.set_defaults(func=guarded(_serve))
@@ -64,17 +66,33 @@ def _serve(args: argparse.Namespace) -> int:
         token, generated = resolve_token()
     except ValueError as exc:
         raise CliError(str(exc)) from None
+    recorder = None
+    if args.record or cfg.recording.enabled:
+        from server.recording.writer import open_session_recorder
+
+        try:
+            recorder = open_session_recorder(cfg, prefix="serve", force=True,
+                                             metadata={"backend": args.backend})
+        except OSError as exc:
+            raise CliError(f"cannot open a recording in {cfg.recording.directory}: {exc}") from None
     try:
-        service, backend = build_service(cfg, args.backend, seed=args.seed)
+        service, backend = build_service(cfg, args.backend, seed=args.seed, recorder=recorder)
     except (OSError, ValueError, RuntimeError) as exc:
+        if recorder is not None:
+            recorder.close()
         raise CliError(f"cannot open the {args.backend} backend: {exc}") from None
+
+    def close_devices() -> None:
+        backend.close()
+        if recorder is not None:
+            recorder.close()
+
     proc = ConsoleProcess(service, cfg, token=token, host=host, api_port=api_port,
                           console_port=console_port, console=not args.no_console,
-                          on_close=backend.close, realtime=not args.no_realtime)
+                          on_close=close_devices, realtime=not args.no_realtime)
     try:
         proc.start()
     except PortInUseError as exc:
-        backend.close()
         raise CliError(str(exc)) from None
 
     stop = threading.Event()
@@ -92,6 +110,8 @@ def _serve(args: argparse.Namespace) -> int:
         source = "generated" if generated else "from RADS_TOKEN"
         print(f"  access token ({source}): {token}", flush=True)
         print(f"  scheduling: {proc.priority_note}", flush=True)
+        if recorder is not None:
+            print(f"  recording : {getattr(recorder, 'path', cfg.recording.directory)}", flush=True)
         print("Press Ctrl-C to disable the motors and stop.", flush=True)
         while not stop.wait(0.5):
             pass

@@ -1,0 +1,72 @@
+"""``rads serve`` as a user runs it: a subprocess, URLs and token printed, Ctrl-C stops it."""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import httpx
+
+TOKEN = "serve-test-token-99"
+
+
+def _serve(*args: str) -> subprocess.Popen:
+    env = {**os.environ, "RADS_TOKEN": TOKEN, "PYTHONUNBUFFERED": "1"}
+    return subprocess.Popen(
+        [sys.executable, "-c", "import sys; from server.cli import main; sys.exit(main(sys.argv[1:]))",
+         "serve", *args],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+    )
+
+
+def test_serve_prints_urls_and_token_and_stops_on_ctrl_c():
+    proc = _serve("--api-port", "0", "--console-port", "0", "--no-realtime")
+    lines: list[str] = []
+    try:
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            if "Press Ctrl-C" in line:
+                break
+        text = "".join(lines)
+        assert "access token (from RADS_TOKEN): " + TOKEN in text, text
+        api = re.search(r"dashboard : (http://\S+)/", text).group(1)
+        console = re.search(r"3D console: (http://\S+)", text).group(1)
+        assert httpx.get(f"{api}/api/health", timeout=5).json()["loop_running"] is True
+        assert httpx.get(console, timeout=5).status_code == 200
+        r = httpx.post(f"{api}/api/start", headers={"Authorization": f"Bearer {TOKEN}"}, timeout=5)
+        assert r.status_code == 200
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, err
+    assert "motors disabled first" in err and "stopped" in err
+
+
+def test_serve_refuses_a_taken_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        proc = _serve("--api-port", str(port), "--console-port", "0", "--no-realtime")
+        out, err = proc.communicate(timeout=90)
+    assert proc.returncode == 2
+    assert f"api port {port}" in err and "not available" in err
+
+
+def test_serve_rejects_an_unknown_backend():
+    proc = _serve("--backend", "warp-drive")
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 2
+    assert "warp-drive" in err and "sim" in err
