@@ -13,7 +13,10 @@ import pytest
 
 from rads_core.config import RadsConfig, replace
 from rads_core.hardware import Actuators, BeatSource, DriveFault, FrameSource
+from rads_core.kinematics import SheathGeometry, input_from_pulleys, input_to_tip
+from rads_core.plant import stage_setpoint
 from rads_core.segmentation import segment_tip
+from rads_core.ultrasound import px_from_m
 from server.backends import BUILDERS, Backend, build_fake_serial_backend, build_serial_backend
 from server.clock import MonotonicClock, SimClock
 from server.commands import SetTrajectory, SetValveCompensation, Start
@@ -80,15 +83,24 @@ def test_frames_show_the_tip_the_fake_drives_imply(cfg: RadsConfig) -> None:
     clock = SimClock(0.0)
     backend = build_fake_serial_backend(replace(cfg, plant={"dropout_rate": 0.0}), clock, seed=3)
     try:
+        geom = SheathGeometry.from_config(cfg.geometry)
+        psi = np.array([0.15, 0.1])
+        p_z = float(input_to_tip(geom, input_from_pulleys(geom, psi, "curvature"), "curvature")[2])
         backend.actuators.enable()
-        backend.actuators.servo_jp(np.array([0.15, 0.1, 0.0]))
+        # the stage keeps the bent tip in the image plane, as the loop does
+        backend.actuators.servo_jp(np.array([psi[0], psi[1], stage_setpoint(geom, p_z)]))
         clock.sleep_until(1.0)
         frame = backend.frames.latest()
         assert frame is not None and frame.image.shape == (cfg.ultrasound.height_px, cfg.ultrasound.width_px)
-        det = segment_tip(frame.image, cfg.segmentation, cfg.ultrasound, cfg.geometry.sheath_radius, seed=0)
-        assert det.found, det.reason
+        assert abs(frame.out_of_plane_m) < 0.5e-3
         truth_xy = np.asarray(frame.truth_tip_m)
         assert np.linalg.norm(truth_xy) > 0.004  # really bent, not the straight pose
+        # the frame shows the tip of the plant the fake drives moved (at rest by now)
+        np.testing.assert_allclose(truth_xy, backend.truth()["tip"][:2], atol=1e-5)
+        # ... and the segmentation finds it there (searching around it, as the loop does)
+        det = segment_tip(frame.image, cfg.segmentation, cfg.ultrasound, cfg.geometry.sheath_radius,
+                          window_center_px=px_from_m(cfg.ultrasound, truth_xy), seed=0)
+        assert det.found, det.reason
         assert np.hypot(det.x_m - truth_xy[0], det.y_m - truth_xy[1]) < 0.5e-3
     finally:
         backend.close()
