@@ -450,7 +450,7 @@ class HardwareConfig(_Section):
     pulley_limit: float = param(1.0, 0.01, 20.0, doc="pulley software limit |psi| <= [rad] (checked before sending)")
     pulley_speed: float = param(20.0, 0.01, 1000.0, doc="pulley profile speed SP [rad/s]")
     pulley_accel: float = param(400.0, 0.1, 1e5, doc="pulley profile acceleration AC = DC [rad/s^2]")
-    capture_device: str = param("0", doc="OpenCV capture device index or URL")
+    capture_device: str = param("0", doc="OpenCV capture device index, file or URL, or igtl://HOST:PORT for PLUS IMAGE messages")
     crop: tuple[int, ...] = param((0, 0, 0, 0), 0, 100000, length=4, doc="x, y, w, h of the sector in the grab (0,0,0,0: whole)")
 
 
