@@ -375,8 +375,8 @@ class TipMpc:
         self._P = sparse.triu(sparse.csc_matrix(Pd), format="csc")
         self._q = np.zeros(n)
         self._q[self._isb:] = w1
-        self._tracked = np.zeros(2 * N, dtype=bool)
-        self._tracked[2 * (Nm - 1):] = True
+        self._track_factor = np.zeros(2 * N)  # q_p = -2 r (mm) on the tracked steps N_m..N
+        self._track_factor[2 * (Nm - 1):] = -2.0 * _MM
 
         # ---- constraints
         t = _Triplets()
@@ -440,6 +440,8 @@ class TipMpc:
         self._A, pos = t.build((self.m, n))
         self._A_data = self._A.data.copy()
         self._pos_jac = pos[np.asarray(jac_triplets, dtype=np.intp)]
+        self._jac_pattern = np.tile(np.arange(4), N)  # triplet order: j, axis, component
+        self._jac_factor = -_MM / self._a_scale[None, :]
         self._pos_reg = pos[np.asarray(reg_triplets, dtype=np.intp)]
         self._l = np.zeros(self.m)
         self._u = np.zeros(self.m)
@@ -462,6 +464,10 @@ class TipMpc:
         if mpc_cfg.time_limit > 0.0:
             settings["time_limit"] = mpc_cfg.time_limit
         self._solver.setup(self._P, self._q, self._A, self._l, self._u, **settings)
+        ext = getattr(self._solver, "_solver", None)
+        self._ext = ext if all(
+            hasattr(ext, name) for name in ("update_data_vec", "update_data_mat", "solve", "info")
+        ) else None
         self._x_prev: FloatArray | None = None
 
     # ------------------------------------------------------------------ helpers
@@ -622,28 +628,27 @@ class TipMpc:
         if ref.shape != (self.N, 2):
             raise ValueError(f"reference must have shape ({self.N}, 2) in metres, got {ref.shape}")
         p0 = state.p[:2]
-        if not (
-            np.all(np.isfinite(ref)) and np.all(np.isfinite(state.p))
-            and np.all(np.isfinite(state.u)) and np.all(np.isfinite(state.a_prev))
-        ):
+        # one sum is non-finite iff some entry is (values are metres/radians, no overflow)
+        total = float(ref.sum()) + float(state.p.sum()) + float(state.u.sum())
+        if not math.isfinite(total + float(state.a_prev.sum())):
             return self._fail(MpcStatus.INVALID_INPUT, state.u, np.nan_to_num(p0), t0)
         try:
             jac = np.asarray(input_jacobian(self.geom, state.u, self.parametrisation))[:2, :]
         except ValueError:
             return self._fail(MpcStatus.INVALID_INPUT, state.u, p0, t0)
-        if not np.all(np.isfinite(jac)):
+        if not math.isfinite(float(jac.sum())):
             return self._fail(MpcStatus.INVALID_INPUT, state.u, p0, t0)
 
         # ---- values of A
         data = self._A_data
-        data[self._pos_jac] = np.tile((-_MM * jac / self._a_scale).reshape(-1), self.N)
+        data[self._pos_jac] = (jac * self._jac_factor).reshape(-1)[self._jac_pattern]
         hp, dropped = self._halfplanes(regions, p0)
         k = len(hp)
         if k:
             data[self._pos_reg[: 2 * self.N * k]] = np.repeat(hp[:, :2], self.N, axis=0).reshape(-1)
         # ---- q: tracking and previous increment
         q = self._q
-        q[self._ip:self._ia] = np.where(self._tracked, -2.0 * _MM * ref.reshape(-1), 0.0)
+        np.multiply(ref.reshape(-1), self._track_factor, out=q[self._ip:self._ia])
         a0 = self._a_scale * state.a_prev
         self._l[self._r_inc:self._r_inc + 2] = a0
         self._u[self._r_inc:self._r_inc + 2] = a0
@@ -660,19 +665,31 @@ class TipMpc:
 
         solver = self._solver
         try:
-            solver.update(q=q, l=self._l, u=self._u, Ax=data)
             if self._x_prev is None:
+                solver.update(q=q, l=self._l, u=self._u, Ax=data)
                 # cold: start from "hold still" (feasible for the model and speed rows)
                 x0 = np.zeros(self.n)
                 x0[self._ip:self._ia] = np.tile(p0 * _MM, self.N)
                 solver.warm_start(x=x0, y=np.zeros(self.m))
-            res = solver.solve(raise_error=False)
+                res = solver.solve(raise_error=False)
+                info, x = res.info, res.x
+            elif self._ext is not None:
+                # osqp 1.x extension object: same calls as OSQP.update/solve without the
+                # wrapper's per-call copies and namespace building (bounds are already
+                # clipped to OSQP_INFTY)
+                self._ext.update_data_vec(q=q, l=self._l, u=self._u)
+                self._ext.update_data_mat(P_x=None, P_i=None, A_x=data, A_i=None)
+                self._ext.solve()
+                info, x = self._ext.info, self._ext.solution.x
+            else:  # pragma: no cover - other osqp builds
+                solver.update(q=q, l=self._l, u=self._u, Ax=data)
+                res = solver.solve(raise_error=False)
+                info, x = res.info, res.x
         except Exception:  # noqa: BLE001 - the solver must never take the loop down
             self.reset()
             return self._fail(MpcStatus.SOLVER_ERROR, state.u, p0, t0)
-        status = map_osqp_status(res.info.status_val)
-        iters = int(res.info.iter)
-        x = res.x
+        status = map_osqp_status(info.status_val)
+        iters = int(info.iter)
         if status is not MpcStatus.SOLVED or x is None or not np.all(np.isfinite(x)):
             self.reset()
             if status is MpcStatus.SOLVED:
@@ -710,7 +727,7 @@ class TipMpc:
             halfplanes=hp,
             regions_dropped=dropped,
             speed_scaled=speed_scaled,
-            solver_time=float(res.info.run_time),
-            objective=float(res.info.obj_val) / _MM**2,
-            polished=int(res.info.status_polish) == 1,
+            solver_time=float(info.run_time),
+            objective=float(info.obj_val) / _MM**2,
+            polished=int(info.status_polish) == 1,
         )

@@ -31,6 +31,7 @@ Examples
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -277,8 +278,9 @@ class ConvexRegion:
         """A half-plane ``n . p <= b`` outside the polygon, chosen for a predicted path.
 
         Candidates are (i) the outside half-plane of every edge, ``-o_e . p <= -c_e``, and
-        (ii) for every predicted point outside the polygon, the supporting half-plane at its
-        closest boundary point ``q``: ``n = -(p - q)/|p - q|``, ``b = n . q``. Every
+        (ii) for the predicted point nearest to the polygon (if outside), the supporting
+        half-plane at its closest boundary point ``q``: ``n = -(p - q)/|p - q|``,
+        ``b = n . q`` (this one lets the constraint turn smoothly around a corner). Every
         candidate contains no interior point of the polygon (the polygon lies on the far
         side of a supporting line of a convex set), so *any* point satisfying the chosen
         constraint is outside the region - including the straight segments between
@@ -313,24 +315,34 @@ class ConvexRegion:
         best_margin = float(edge_margin[e_best])
         n = -self.normals[e_best]
         b = -float(self.offsets[e_best])
-        # (ii) closest-point candidates for predicted points outside the polygon.
-        outside = np.max(g, axis=1) > 0.0
+        # (ii) the supporting line at the closest boundary point of the most critical
+        # predicted point outside the polygon (smallest max edge value: nearest to it).
+        gmax = np.max(g, axis=1)
+        outside = gmax > 0.0
         if np.any(outside):
-            po = pts[outside]
-            q = self.closest_point(po)  # (Ko, 2)
-            d = po - q
-            dn = np.linalg.norm(d, axis=1)
-            ok = dn > 1e-15
-            if np.any(ok):
-                o = d[ok] / dn[ok, None]  # outward (from polygon to the point)
-                c = np.einsum("ij,ij->i", o, q[ok])
-                margins = np.min(pts @ o.T - c, axis=0)  # (Ko,)
-                k = int(np.argmax(margins))
-                if margins[k] > best_margin:
-                    best_margin = float(margins[k])
-                    n = -o[k]
-                    b = -float(c[k])
+            k = int(np.argmin(np.where(outside, gmax, np.inf)))
+            p = pts[k]
+            q = self._closest_one(p)
+            d = p - q
+            dn = math.hypot(float(d[0]), float(d[1]))
+            if dn > 1e-15:
+                o = d / dn  # outward, from the polygon to the point
+                c = float(o @ q)
+                margin = float(np.min(pts @ o)) - c
+                if margin > best_margin:
+                    best_margin = margin
+                    n = -o
+                    b = -c
         return np.array(n, dtype=np.float64), b, best_margin
+
+    def _closest_one(self, p: FloatArray) -> FloatArray:
+        """Closest boundary point to one point ``p`` (2,)."""
+        rel = p - self._starts  # (M, 2)
+        e = self._edges
+        t = np.clip((rel[:, 0] * e[:, 0] + rel[:, 1] * e[:, 1]) / self._edge_len2, 0.0, 1.0)
+        q = self._starts + t[:, None] * e
+        d2 = np.sum((p - q) ** 2, axis=1)
+        return q[int(np.argmin(d2))]
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-friendly ``{"vertices": [[x, y], ...]}`` in metres."""
