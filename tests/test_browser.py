@@ -170,6 +170,19 @@ def test_3d_console_toggles_valve_and_estops(console, browser):
     token_box.press("Enter")
     page.get_by_text("Unlocked").wait_for(timeout=10000)
 
+    # draw a forbidden region by clicking three points on the image plane, then close it
+    n_regions = len(api_state(console)["regions"])
+    page.get_by_text("Forbidden regions").click()
+    page.get_by_label("Draw on image plane (this browser)").click()
+    time.sleep(0.5)
+    for x, y in [(450, 330), (560, 330), (520, 430)]:
+        page.mouse.click(x, y)
+        time.sleep(0.5)
+    page.get_by_role("button", name="Close").click()
+    regions = wait_for(lambda: api_state(console)["regions"][n_regions:], what="region drawn in 3D")
+    assert len(regions[0]["vertices_mm"]) == 3
+    page.get_by_label("Draw on image plane (this browser)").click()
+
     before = api_state(console)["valve_compensation"]
     page.get_by_label("Valve compensation").click()
     wait_for(lambda: api_state(console)["valve_compensation"] is (not before), what="valve toggled from 3D console")
