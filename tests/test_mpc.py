@@ -317,3 +317,20 @@ def test_bench_cli_runs(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["bench", "mpc", "--problems", "3", "--quiet"]) == 0
     out = capsys.readouterr().out
     assert "rads TipMpc" in out and "cvxpy" in out and "clarabel" in out
+
+
+def test_start_outside_the_box_reports_slack_and_returns() -> None:
+    mpc, _ = make()
+    mpc.set_limits(0.004, 0.02)
+    u = np.asarray(input_from_tip(GEOM, [0.006, 0.0], "curvature"))  # 2 mm outside the box
+    a_prev = np.zeros(2)
+    slack = []
+    for _ in range(6):
+        p = np.asarray(input_to_tip(GEOM, u, "curvature"))
+        res = mpc.solve(MpcState(p=p, u=u, a_prev=a_prev), np.tile([0.006, 0.0], (N, 1)))
+        assert res.ok
+        slack.append(res.slack_box)
+        u, a_prev = res.u_next, res.a
+    assert slack[0] == pytest.approx(0.002 - 0.0008, abs=1e-6)  # one 0.8 mm step back
+    assert slack[-1] <= TOL
+    assert np.asarray(input_to_tip(GEOM, u, "curvature"))[0] <= 0.004 + 1e-5
