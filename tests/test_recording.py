@@ -63,7 +63,7 @@ def test_round_trip_every_field_and_frame(tmp_path: Path) -> None:
     rows = synthetic_rows(300)
     rng = np.random.default_rng(1)
     images = [rng.integers(0, 256, (60, 80), dtype=np.uint8) for _ in rows]
-    with SessionRecorder(tmp_path / "r.h5", cfg, queue_size=1000, frame_every=1,
+    with SessionRecorder(tmp_path / "r.h5", cfg, queue_size=1000, frame_every=1, blocking=True,
                          metadata={"experiment": "unit"}) as rec:
         for row, img in zip(rows, images, strict=True):
             assert rec.record(row, img)
@@ -153,7 +153,7 @@ def test_full_queue_drops_and_counts_without_blocking(tmp_path: Path) -> None:
             gate.wait(10)
             return super()._write(*args, **kwargs)
 
-    rec = SlowRecorder(tmp_path / "a.h5", queue_size=4, flush_interval=0.05)
+    rec = SlowRecorder(tmp_path / "a.h5", queue_size=4, flush_interval=0.05, frame_lag_limit=60.0)
     assert rec.record({"t": 0.0}, np.zeros((8, 8), np.uint8))
     assert entered.wait(10)  # the writer thread is now stuck in its first write
     results = [rec.record({"t": 0.04 * (k + 1)}, np.zeros((8, 8), np.uint8)) for k in range(10)]
@@ -170,7 +170,7 @@ def test_full_queue_drops_and_counts_without_blocking(tmp_path: Path) -> None:
 def test_frame_every_dedup_and_shape_rejection(tmp_path: Path) -> None:
     cfg = replace(RadsConfig(), recording={"frame_every": 3})
     img = np.zeros((16, 24), np.uint8)
-    with SessionRecorder(tmp_path / "a.h5", cfg, queue_size=200) as rec:
+    with SessionRecorder(tmp_path / "a.h5", cfg, queue_size=200, blocking=True) as rec:
         for k in range(30):
             # each frame is used by two cycles (same index): stored at most once
             frame = Frame(image=img + (k // 2), t_exposure=0.04 * (k // 2) - 0.2, index=k // 2)
@@ -188,7 +188,7 @@ def test_frame_every_dedup_and_shape_rejection(tmp_path: Path) -> None:
         rec.record({"t": 0.0}, img)
     with Recording(tmp_path / "b.h5") as r:
         assert r.n_frames == 0 and r.n_cycles == 1
-    with SessionRecorder(tmp_path / "c.h5", frame_every=1) as rec:
+    with SessionRecorder(tmp_path / "c.h5", frame_every=1, blocking=True) as rec:
         rec.record({"t": 0.0}, np.zeros((16, 24), np.float32))  # wrong dtype
         rec.record({"t": 0.04}, np.zeros((2, 16, 24), np.uint8))  # not 2-D
         rec.record({"t": 0.08}, img)
@@ -218,7 +218,7 @@ def test_events_regions_from_snapshots(tmp_path: Path) -> None:
     assert fields["faults"] == "lost tip" and fields["time_mpc_ms"] == 1.5
     assert fields["true_z"] == pytest.approx(0.0249) and fields["frame_index"] == 3
     assert frame is snaps[3].frame
-    with SessionRecorder(tmp_path / "a.h5", queue_size=100) as rec:
+    with SessionRecorder(tmp_path / "a.h5", queue_size=100, blocking=True) as rec:
         for s in snaps:
             rec.record_snapshot(s)
     with Recording(tmp_path / "a.h5") as r:
@@ -236,7 +236,8 @@ CHILD = textwrap.dedent(
     import sys, time
     import numpy as np
     from server.recording import SessionRecorder
-    rec = SessionRecorder(sys.argv[1], queue_size=10000, flush_interval=0.2)
+    rec = SessionRecorder(sys.argv[1], queue_size=10000, flush_interval=0.2,
+                          frame_lag_limit=1e9)
     img = np.arange(48 * 64, dtype=np.uint32).reshape(48, 64).astype(np.uint8)
     k = 0
     reported = 0
@@ -298,7 +299,7 @@ def test_reader_rejects_non_recordings(tmp_path: Path) -> None:
 
 def _frames_file(tmp_path: Path, n: int = 10) -> Path:
     path = tmp_path / "frames.h5"
-    with SessionRecorder(path, queue_size=100) as rec:
+    with SessionRecorder(path, queue_size=100, blocking=True) as rec:
         for k in range(n):
             rec.record({"t": 1.0 + 0.04 * k, "frame_index": k, "frame_t_exposure": 0.8 + 0.04 * k},
                        np.full((4, 6), k, np.uint8))
@@ -351,7 +352,7 @@ def test_recording_a_simulated_run_reads_back_the_snapshots(tmp_path: Path) -> N
                   recording={"frame_every": 2})
     clock = SimClock(0.0)
     backend = build_sim_backend(cfg, clock, 3)
-    rec = SessionRecorder(tmp_path / "sim.h5", cfg, queue_size=1000)
+    rec = SessionRecorder(tmp_path / "sim.h5", cfg, queue_size=1000, blocking=True)
     svc = ControlService(cfg, backend.actuators, backend.frames, clock=clock,
                          beats=backend.beats, truth=backend.truth, recorder=rec)
     snaps = []
@@ -415,7 +416,8 @@ def test_open_session_recorder_follows_the_config(tmp_path: Path) -> None:
 
 
 def test_first_frames_arriving_after_the_first_flush_set_the_frame_shape(tmp_path: Path) -> None:
-    rec = SessionRecorder(tmp_path / "late.h5", flush_interval=0.02, queue_size=100)
+    rec = SessionRecorder(tmp_path / "late.h5", flush_interval=0.02, queue_size=100,
+                          blocking=True)
     try:
         for k in range(5):
             rec.record({"t": 0.04 * k})  # no frames yet (e.g. the grabber is still starting)
@@ -452,3 +454,37 @@ def test_a_failing_writer_reports_and_keeps_draining(tmp_path: Path) -> None:
     assert stats.rows == 0
     assert stats.rows + stats.dropped_records == 40  # every record is accounted for
     assert stats.dropped_frames == 40 and accepted >= 1
+
+
+def test_frames_are_shed_when_the_writer_falls_behind(tmp_path: Path) -> None:
+    """Records that waited too long keep their row but lose their frame (counted)."""
+    gate = threading.Event()
+    entered = threading.Event()
+
+    class SlowRecorder(SessionRecorder):
+        def _write(self, *args, **kwargs):  # type: ignore[no-untyped-def]
+            entered.set()
+            gate.wait(10)
+            return super()._write(*args, **kwargs)
+
+    rec = SlowRecorder(tmp_path / "a.h5", queue_size=50, flush_interval=0.05,
+                       frame_lag_limit=0.0)  # any wait counts as "behind"
+    rec.record({"t": 0.0}, np.zeros((8, 8), np.uint8))
+    assert entered.wait(10)
+    for k in range(10):
+        assert rec.record({"t": 0.04 * (k + 1)}, np.zeros((8, 8), np.uint8))
+    threading.Event().wait(0.01)  # they now wait in the queue behind the stuck write
+    gate.set()
+    stats = rec.close()
+    assert stats.rows == 11 and stats.dropped_records == 0
+    assert stats.frames + stats.dropped_frames == 11 and stats.dropped_frames >= 10
+    with Recording(tmp_path / "a.h5") as r:
+        assert r.n_cycles == 11 and r.status["dropped_frames"] == stats.dropped_frames
+
+
+def test_blocking_mode_never_drops(tmp_path: Path) -> None:
+    with SessionRecorder(tmp_path / "b.h5", queue_size=1, blocking=True) as rec:
+        for k in range(50):
+            assert rec.record({"t": 0.04 * k}, np.full((8, 8), k, np.uint8))
+    assert (rec.stats.rows, rec.stats.frames, rec.stats.dropped_records,
+            rec.stats.dropped_frames) == (50, 50, 0, 0)

@@ -18,7 +18,7 @@ from server.recording import Recording, SessionRecorder
 
 
 def _write(path: Path, n: int) -> None:
-    with SessionRecorder(path, queue_size=n + 10) as rec:
+    with SessionRecorder(path, queue_size=n + 10, blocking=True) as rec:
         for k in range(n):
             t = 0.04 * k
             rec.record({"t": t, "cycle": k, "mode": "tracking", "reference_x": 0.0,

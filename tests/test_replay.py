@@ -29,7 +29,7 @@ def sim_recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
                   recording={"frame_every": 1})
     clock = SimClock(0.0)
     backend = build_sim_backend(cfg, clock, 5)
-    rec = SessionRecorder(path, cfg, queue_size=1000)
+    rec = SessionRecorder(path, cfg, queue_size=1000, blocking=True)
     svc = ControlService(cfg, backend.actuators, backend.frames, clock=clock,
                          beats=backend.beats, truth=backend.truth, recorder=rec)
     for c in (SetValveCompensation(True), Start(source="test")):
@@ -65,7 +65,7 @@ def test_replay_source_feeds_segmentation_like_the_original_frames(tmp_path: Pat
     images = [renderer.render(tip, rng=rng)[0] for tip in tips]
     originals = [segment_tip(im, cfg.segmentation, cfg.ultrasound, cfg.geometry.sheath_radius,
                              seed=k) for k, im in enumerate(images)]
-    with SessionRecorder(tmp_path / "r.h5", cfg) as rec:
+    with SessionRecorder(tmp_path / "r.h5", cfg, blocking=True) as rec:
         for k, (im, det) in enumerate(zip(images, originals, strict=True)):
             rec.record({"t": 0.04 * k, "frame_index": k, "measured_x": det.x_m,
                         "measured_y": det.y_m}, im)

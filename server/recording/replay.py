@@ -301,7 +301,7 @@ def run_offline_loop(
     clock = SimClock(float(t[0]) if t.size and np.isfinite(t[0]) else 0.0)
     frames = ReplayFrameSource(rec, speed=1.0, clock=clock.now,
                                origin=float(t[0]) if t.size else None)
-    recorder = SessionRecorder(output, cfg, queue_size=4096,
+    recorder = SessionRecorder(output, cfg, queue_size=4096, blocking=True,
                                metadata={"replay_of": rec.id}) if output else None
     svc = ControlService(cfg, IdealActuators(), frames, clock=clock, controller=controller,
                          recorder=recorder)

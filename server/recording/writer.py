@@ -19,6 +19,10 @@ otherwise silently lose a column); declare additional columns with ``extra_field
 A value that cannot be converted to its column's type is stored as the fill value and
 counted in ``stats.bad_values`` (ordinary bad data is not an exception in the loop).
 
+Frames cost most of the writing (compression). When the writer falls behind (a record
+waited longer than ``frame_lag_limit`` in the queue), it drops that record's frame and
+counts it, so the cycle rows keep reaching the file within the flush guarantee.
+
 ``frame`` is ``None``, a ``(H, W) uint8`` array, or a :class:`rads_core.hardware.Frame`
 (its ``index``/``t_exposure`` then fill ``frame_index``/``frame_t_exposure``). A frame whose
 ``frame_index`` equals the previous one is not a new frame and is not stored again; of the
@@ -199,18 +203,18 @@ def new_recording_path(directory: str | os.PathLike[str], prefix: str = "rads") 
 
 def open_session_recorder(
     cfg: RadsConfig, *, prefix: str = "rads", force: bool = False,
-    metadata: Mapping[str, Any] | None = None,
+    metadata: Mapping[str, Any] | None = None, blocking: bool = False,
 ) -> SessionRecorder | None:
     """A recorder in ``cfg.recording.directory`` when ``cfg.recording.enabled`` (or ``force``).
 
     What ``rads serve`` / ``rads experiment`` call: pass the result as
     ``ControlService(..., recorder=...)`` and ``close()`` it at shutdown. Returns None when
-    recording is off.
+    recording is off. Use ``blocking=True`` for simulated-time runs (``rads experiment``).
     """
     if not (cfg.recording.enabled or force):
         return None
     path = new_recording_path(cfg.recording.directory, prefix)
-    return SessionRecorder(path, cfg, metadata=metadata)
+    return SessionRecorder(path, cfg, metadata=metadata, blocking=blocking)
 
 
 def _check_schema(fields: Sequence[FieldSpec]) -> tuple[FieldSpec, ...]:
@@ -378,7 +382,8 @@ _DEFAULT_NAMES = frozenset(s.name for s in CYCLE_FIELDS)
 
 
 class _Pending:
-    __slots__ = ("fields", "image", "frame_t", "frame_exposure", "frame_index")
+    __slots__ = ("fields", "image", "frame_t", "frame_exposure", "frame_index", "t_queued",
+                 "chunk", "shape")
 
     def __init__(self, fields: dict[str, Any], image: NDArray[np.uint8] | None,
                  frame_t: float, frame_exposure: float, frame_index: int) -> None:
@@ -387,6 +392,9 @@ class _Pending:
         self.frame_t = frame_t
         self.frame_exposure = frame_exposure
         self.frame_index = frame_index
+        self.t_queued = time.monotonic()
+        self.chunk: bytes | None = None  # the frame, compressed by the writer thread
+        self.shape: tuple[int, ...] = ()
 
 
 class SessionRecorder:
@@ -410,6 +418,16 @@ class SessionRecorder:
     compression_level : int, optional
         Deflate level 0..9 for the frames (0: uncompressed; the cycle columns use at least
         1); default ``cfg.recording.compression_level``.
+    frame_lag_limit : float, optional
+        When the writer takes a record that waited longer than this in the queue [s]
+        (the machine cannot keep up), its frame is dropped (counted in
+        ``dropped_frames``) so the cycle rows still reach the file within the flush
+        guarantee; default ``flush_interval / 2``.
+    blocking : bool
+        For simulated-time runs (``ControlService.run_steps``, ``rads experiment``) that
+        outpace the writer: ``record()`` waits for queue space instead of dropping, and no
+        frame is shed, so the file is complete and deterministic. Never use it in a
+        real-time loop.
     extra_fields : sequence of FieldSpec
         Additional per-cycle columns (same layout as :data:`CYCLE_FIELDS`).
     metadata : mapping, optional
@@ -430,6 +448,8 @@ class SessionRecorder:
         queue_size: int | None = None,
         flush_interval: float | None = None,
         compression_level: int | None = None,
+        frame_lag_limit: float | None = None,
+        blocking: bool = False,
         extra_fields: Iterable[FieldSpec] = (),
         metadata: Mapping[str, Any] | None = None,
     ) -> None:
@@ -449,6 +469,9 @@ class SessionRecorder:
         if not 0 <= compression_level <= 9:
             raise RecordingError(f"compression_level must be 0..9, got {compression_level}")
         self.flush_interval = float(flush_interval)
+        self.blocking = bool(blocking)
+        self.frame_lag_limit = (math.inf if self.blocking else 0.5 * self.flush_interval
+                                if frame_lag_limit is None else float(frame_lag_limit))
         self.compression_level = int(compression_level)
         self.schema = _check_schema((*CYCLE_FIELDS, *extra_fields))
         self._names = frozenset(s.name for s in self.schema)
@@ -496,7 +519,8 @@ class SessionRecorder:
         Returns
         -------
         bool
-            True when queued, False when dropped (queue full, or recorder closed).
+            True when queued, False when dropped (queue full, or recorder closed). With
+            ``blocking=True`` it waits for space instead.
 
         Raises
         ------
@@ -533,8 +557,12 @@ class SessionRecorder:
                         frame_t = _as_float(row.get("t", _NAN))
                         frame_exposure = _as_float(row.get("frame_t_exposure", frame_t))
                         frame_index = int(idx) if idx is not None else self._frames_offered - 1
+        item = _Pending(row, image, frame_t, frame_exposure, frame_index)
         try:
-            self._queue.put_nowait(_Pending(row, image, frame_t, frame_exposure, frame_index))
+            if self.blocking:
+                self._queue.put(item)
+            else:
+                self._queue.put_nowait(item)
         except queue.Full:
             with self._lock:
                 self._dropped_records += 1
@@ -721,8 +749,9 @@ class SessionRecorder:
                     if isinstance(item, tuple):
                         events.append(item[1:])
                     else:
+                        self._prepare(item)
                         pending.append(item)
-                    if len(pending) >= 4 * _CYCLE_CHUNK:
+                    if len(pending) >= 4 * _CYCLE_CHUNK or time.monotonic() >= next_flush:
                         break
                     item = self._queue.get_nowait()
             except queue.Empty:
@@ -735,7 +764,7 @@ class SessionRecorder:
                 # Broken file: keep draining so the producer never blocks; count the loss.
                 with self._lock:
                     self._dropped_records += len(pending) + len(events)
-                    self._dropped_frames += sum(p.image is not None for p in pending)
+                    self._dropped_frames += sum(p.chunk is not None for p in pending)
                 pending, events = [], []
                 continue
             try:
@@ -752,9 +781,23 @@ class SessionRecorder:
                 log.error("recording %s failed: %s", self.path, self._error)
                 with self._lock:  # this batch is lost: count it
                     self._dropped_records += len(pending) + len(events)
-                    self._dropped_frames += sum(p.image is not None for p in pending)
+                    self._dropped_frames += sum(p.chunk is not None for p in pending)
             pending, events = [], []
         self._finish()
+
+    def _prepare(self, p: _Pending) -> None:
+        """Compress the record's frame now (GIL released), or drop it when far behind."""
+        img = p.image
+        if img is None:
+            return
+        p.image = None
+        if time.monotonic() - p.t_queued > self.frame_lag_limit:
+            with self._lock:
+                self._dropped_frames += 1
+            return
+        p.shape = img.shape
+        raw = img.tobytes()
+        p.chunk = zlib.compress(raw, self.compression_level) if self.compression_level else raw
 
     def _write(self, pending: list[_Pending], events: list[tuple[float, bytes, bytes]],
                *, closed: bool) -> None:
@@ -771,20 +814,17 @@ class SessionRecorder:
                 d.resize((n0 + n,))
                 d[n0:] = col
                 _yield_gil()
-        images = [(i, p) for i, p in enumerate(pending) if p.image is not None]
+        images = [(i, p) for i, p in enumerate(pending) if p.chunk is not None]
         m0 = self._frames
-        if images and f["frames/images"].shape[1:] != images[0][1].image.shape:  # type: ignore[union-attr]
-            f = self._reshape_frames(images[0][1].image.shape)  # type: ignore[union-attr]
+        if images and f["frames/images"].shape[1:] != images[0][1].shape:
+            f = self._reshape_frames(images[0][1].shape)
         if images:
             g = f["frames"]
             di = g["images"]
             m = len(images)
             di.resize((m0 + m, *di.shape[1:]))
             for k, (_, p) in enumerate(images):
-                assert p.image is not None
-                raw = p.image.tobytes()
-                chunk = zlib.compress(raw, self.compression_level) if self.compression_level else raw
-                di.id.write_direct_chunk((m0 + k, 0, 0), chunk, 0)
+                di.id.write_direct_chunk((m0 + k, 0, 0), p.chunk, 0)
                 _yield_gil()
             for name, vals in (
                 ("t", [p.frame_t for _, p in images]),
