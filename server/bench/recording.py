@@ -100,6 +100,7 @@ def _paced(cfg: RadsConfig, frames: list[NDArray[np.uint8]], seconds: float, rat
         stats = rec.close()
         out["record_call"] = _pct(call)
         out["dropped"] = stats.dropped_records
+        out["dropped_frames"] = stats.dropped_frames
         out["rows"] = stats.rows
         out["frames"] = stats.frames
         size = path.stat().st_size if path is not None else 0
@@ -118,6 +119,7 @@ def _burst(cfg: RadsConfig, frames: list[NDArray[np.uint8]], n: int, path: Path)
     stats = rec.close()
     t_all = time.perf_counter() - t0
     return {"records": n, "accepted": int(accepted), "dropped": stats.dropped_records,
+            "frames_written": stats.frames, "frames_shed": stats.dropped_frames,
             "accept_rate_per_s": n / t_put, "written_rows_per_s": stats.rows / t_all,
             "queue_size": cfg.recording.queue_size}
 
@@ -162,7 +164,8 @@ def _kill(seconds: float, rate: float, path: Path) -> dict[str, Any]:
         t = r.field("t")
         n = r.n_cycles
         last = float(t[-1]) if n else float("nan")
-        return {"rows_readable": n, "complete": r.complete, "loss_s": t_kill - last,
+        return {"rows_readable": n, "frames_readable": r.n_frames, "complete": r.complete,
+                "loss_s": t_kill - last,
                 "flush_interval_s": RadsConfig().recording.flush_interval}
 
 
@@ -192,14 +195,17 @@ def _main(args: argparse.Namespace) -> int:
         la = res["lateness"]
         print(f"  wake-up lateness {name:<17} p50 {la['p50_us']:.0f} us  p99 {la['p99_us']:.0f} us"
               f"  max {la['max_us']:.0f} us")
-    print(f"  dropped {r['dropped']}, rows {r['rows']}, frames {r['frames']}, file "
+    print(f"  dropped records {r['dropped']}, frames shed {r['dropped_frames']}, rows {r['rows']}, "
+          f"frames {r['frames']}, file "
           f"{r['bytes_per_minute'] / 1e6:.1f} MB/min, frame compression x{r['frame_compression_ratio']:.2f}")
     bu = out["burst"]
     print(f"burst {bu['records']} records: accepted {bu['accepted']} ({bu['accept_rate_per_s']:.0f}/s), "
-          f"dropped {bu['dropped']} (queue {bu['queue_size']}), written {bu['written_rows_per_s']:.0f} rows/s")
+          f"dropped {bu['dropped']} (queue {bu['queue_size']}), written {bu['written_rows_per_s']:.0f} rows/s "
+          f"with {bu['frames_written']} frames ({bu['frames_shed']} shed)")
     if "kill" in out:
         k = out["kill"]
-        print(f"SIGKILL after {args.seconds:g} s: {k['rows_readable']} rows readable, lost the last "
+        print(f"SIGKILL after {args.seconds:g} s: {k['rows_readable']} rows / {k['frames_readable']} "
+              f"frames readable, lost the last "
               f"{k['loss_s']:.3f} s (flush interval {k['flush_interval_s']:g} s)")
     if args.json:
         text = json.dumps(out, indent=2)
