@@ -270,13 +270,23 @@ def _regions_key(regions: Any) -> tuple[tuple[str, bytes], ...]:
     return tuple(sorted(items))
 
 
+def _floats(value: Any) -> tuple[float, ...]:
+    """A flat tuple of floats (fast path for the loop's tuples)."""
+    if isinstance(value, tuple):
+        try:
+            return tuple(float(v) for v in value)
+        except (TypeError, ValueError):
+            pass
+    return tuple(np.asarray(value, dtype=float).ravel().tolist())
+
+
 def _pair(value: Any) -> tuple[float, float] | None:
     if value is None:
         return None
-    arr = np.asarray(value, dtype=float).ravel()
-    if arr.size < 2:
+    v = _floats(value)
+    if len(v) < 2:
         return None
-    return float(arr[0]), float(arr[1])
+    return v[0], v[1]
 
 
 def _get(obj: Any, name: str, default: Any = None) -> Any:
@@ -317,9 +327,9 @@ def record_from_snapshot(snapshot: Any) -> tuple[dict[str, Any], Any]:
         f["measured_x"], f["measured_y"] = m
     est = _get(snapshot, "estimate")
     if est is not None:
-        e = np.asarray(est, dtype=float).ravel()
-        for i, axis in enumerate("xyz"[: e.size]):
-            f[f"estimate_{axis}"] = float(e[i])
+        e = _floats(est)
+        for i, axis in enumerate("xyz"[: len(e)]):
+            f[f"estimate_{axis}"] = e[i]
     for src, dst in (("reference", "reference"), ("desired", "desired"), ("valve", "valve")):
         p = _pair(_get(snapshot, src))
         if p is not None:
@@ -331,9 +341,9 @@ def record_from_snapshot(snapshot: Any) -> tuple[dict[str, Any], Any]:
     if cmd is None:
         cmd = _get(snapshot, "q")
     if cmd is not None:
-        q = np.asarray(cmd, dtype=float).ravel()
-        for i, name in enumerate(("psi_x", "psi_y", "stage_z")[: q.size]):
-            f[name] = float(q[i])
+        q = _floats(cmd)
+        for i, name in enumerate(("psi_x", "psi_y", "stage_z")[: len(q)]):
+            f[name] = q[i]
     for name in ("slack", "clamped"):
         v = _get(snapshot, name)
         if v is not None:
@@ -344,9 +354,9 @@ def record_from_snapshot(snapshot: Any) -> tuple[dict[str, Any], Any]:
         if tip is None:
             tip = _get(truth, "p_tip")
         if tip is not None:
-            tp = np.asarray(tip, dtype=float).ravel()
-            for i, axis in enumerate("xyz"[: tp.size]):
-                f[f"true_{axis}"] = float(tp[i])
+            tp = _floats(tip)
+            for i, axis in enumerate("xyz"[: len(tp)]):
+                f[f"true_{axis}"] = tp[i]
         tv = _pair(_get(truth, "valve"))
         if tv is not None:
             f["true_valve_x"], f["true_valve_y"] = tv
