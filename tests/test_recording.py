@@ -413,6 +413,13 @@ def test_open_session_recorder_follows_the_config(tmp_path: Path) -> None:
         assert f["frames/images"][0].tolist() == np.ones((4, 4)).tolist()
     with pytest.raises(RecordingError, match="flush_interval"):
         SessionRecorder(tmp_path / "x.h5", flush_interval=2.0)
+    # file problems are OSErrors too (what `rads serve` catches)
+    with pytest.raises(OSError, match="already exists"):
+        SessionRecorder(rec.path)
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(OSError):
+        open_session_recorder(replace(cfg, recording={"enabled": True,
+                                                      "directory": str(tmp_path / "afile")}))
 
 
 def test_first_frames_arriving_after_the_first_flush_set_the_frame_shape(tmp_path: Path) -> None:

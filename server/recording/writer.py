@@ -92,6 +92,7 @@ __all__ = [
     "FieldSpec",
     "RecorderStats",
     "RecordingError",
+    "RecordingFileError",
     "SessionRecorder",
     "new_recording_path",
     "open_session_recorder",
@@ -107,6 +108,10 @@ FORMAT_VERSION = 1
 
 class RecordingError(ValueError):
     """Bad use of the recorder (unknown field, bad schema, bad path); the message names it."""
+
+
+class RecordingFileError(RecordingError, OSError):
+    """The recording file cannot be created or already exists (also an ``OSError``)."""
 
 
 class FieldSpec(NamedTuple):
@@ -445,8 +450,11 @@ class SessionRecorder:
 
     Raises
     ------
+    RecordingFileError
+        The file exists or cannot be created (a :class:`RecordingError` and an
+        ``OSError``).
     RecordingError
-        The file exists, cannot be created, or the schema is bad.
+        Bad schema or parameters.
     """
 
     def __init__(
@@ -672,11 +680,11 @@ class SessionRecorder:
     def _create(self, metadata: Mapping[str, Any]) -> h5py.File:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         if self.path.exists():
-            raise RecordingError(f"recording file {self.path} already exists")
+            raise RecordingFileError(f"recording file {self.path} already exists")
         try:
             f = h5py.File(self.path, "w-", libver="latest")
         except OSError as exc:
-            raise RecordingError(f"cannot create recording {self.path}: {exc}") from exc
+            raise RecordingFileError(f"cannot create recording {self.path}: {exc}") from exc
         now = time.time()
         f.attrs["format"] = FORMAT_NAME
         f.attrs["format_version"] = FORMAT_VERSION
