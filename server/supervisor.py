@@ -479,19 +479,34 @@ class SafetyClamp:
         if np.any(np.abs(p) > box):
             p = np.clip(p, -position_max, position_max)
             kinds.append("box")
-        # regions: project out (a few passes for touching regions), else stay put
-        hit = False
-        for _ in range(4):
-            inside = [v for v in regions if _inside(v, p, self.position_tolerance)]
-            if not inside:
-                break
-            hit = True
-            p = _nearest_outside(inside[0], p, 0.0)
-        else:
-            if any(_inside(v, p, self.position_tolerance) for v in regions):
-                p = p_prev
-        if hit:
+        # regions: project onto the nearest boundary point; if that leaves the speed box
+        # or the tip box (or touches another region), stop instead where the straight move
+        # from the previous command enters the first region (feasible: that segment lies in
+        # the convex speed and tip boxes and, before the entry, outside every region).
+        tol = self.position_tolerance
+        if any(_inside(v, p, tol) for v in regions):
             kinds.append("region")
+            target = p
+            q = p
+            for v in regions:
+                if _inside(v, q, tol):
+                    q = _nearest_outside(v, q, 0.0)
+            ok = (not any(_inside(v, q, tol) for v in regions)
+                  and np.all(np.abs(q - p_prev) <= dmax)
+                  and np.all(np.abs(q) <= box))
+            if ok:
+                p = q
+            elif any(_inside(v, p_prev, tol) for v in regions):
+                p = p_prev  # already inside (should not happen): do not move
+            else:
+                lo, hi = 0.0, 1.0  # lo: outside, hi: inside
+                for _ in range(30):
+                    mid = 0.5 * (lo + hi)
+                    if any(_inside(v, p_prev + mid * (target - p_prev), tol) for v in regions):
+                        hi = mid
+                    else:
+                        lo = mid
+                p = p_prev + lo * (target - p_prev)
         if not kinds:
             return ClampResult(np.asarray(u_cmd, float).copy(), p, ())
         try:

@@ -184,7 +184,7 @@ def test_clamp_speed_box_region_counted() -> None:
     assert c.counts == {"box": 1, "speed": 1, "region": 1, "unreachable": 0, "total": 3}
 
 
-@settings(max_examples=80, deadline=None)
+@settings(max_examples=150, deadline=None)
 @given(
     prev=st.tuples(st.floats(-0.009, 0.009), st.floats(-0.009, 0.009)),
     step=st.tuples(st.floats(-0.004, 0.004), st.floats(-0.004, 0.004)),
