@@ -578,7 +578,13 @@ class SessionRecorder:
         item = _Pending(row, image, frame_t, frame_exposure, frame_index)
         try:
             if self.blocking:
-                self._queue.put(item)
+                while True:
+                    try:
+                        self._queue.put(item, timeout=0.5)
+                        break
+                    except queue.Full:
+                        if not self._thread.is_alive():  # never wait for a dead writer
+                            raise
             else:
                 self._queue.put_nowait(item)
         except queue.Full:
