@@ -381,13 +381,12 @@ def _ransac(
     cuts = np.searchsorted(
         csum, np.arange(1, int(csum[-1]) // _CHUNK_ELEMENTS + 1) * _CHUNK_ELEMENTS, side="right"
     )
-    bounds = np.unique(np.concatenate([[0], cuts, [c]]))
+    bounds = sorted({0, c, *(int(v) for v in cuts)})
     seg_len = np.column_stack([k0, k1]).ravel()  # two index ranges per candidate
     seg_start = np.column_stack([g0, g1]).ravel()
     best_j, best_k, best_cov = -1, -1, 0.0
     evaluated = n
-    for s_, e_ in zip(bounds[:-1], bounds[1:], strict=True):
-        s, e = int(s_), int(e_)
+    for s, e in zip(bounds[:-1], bounds[1:], strict=True):
         ncand = e - s
         kc = kk[s:e]
         total = int(kc.sum())
@@ -632,15 +631,17 @@ def segment_tip(
             radius_seen = None
             if not is_window:
                 # is there a clear circle of the wrong size (e.g. a wrong pixel spacing)?
+                wide_cfg = dataclasses.replace(seg_cfg, iterations=max(400, seg_cfg.iterations))
                 _, wide, _, _ = _ransac(
-                    pts, pnorm, seg_cfg, 0.5 * r_nom, 2.5 * r_hi, box, w, rng
+                    pts, pnorm, wide_cfg, 0.45 * r_nom, 2.5 * r_hi, box, w, rng
                 )
                 if wide is not None and not (r_lo <= wide[2] <= r_hi):
                     reason, radius_seen = "radius out of band", wide[2]
                 elif reason == "radius out of band":
                     reason = "no consensus"
                 timings["ransac"] += time.perf_counter() - t3
-            last = Detection(False, reason=reason, radius_px=radius_seen, edge_points=n_edges)
+            last = Detection(False, reason=reason, radius_px=radius_seen, edge_points=n_edges,
+                             hypotheses=hypotheses)
             continue
         # refinement on the inliers among all edge points of the region
         cx, cy, r = model

@@ -280,7 +280,9 @@ def _bench(args: argparse.Namespace) -> int:
 
     # (c) alternatives on the same frames -------------------------------------------------
     print()
-    print("(c) methods on the same frames")
+    print("(c) methods on the same frames (times over all frames, with and without the sheath; "
+          "rads spends more on frames without it: all hypotheses, plus a wide-radius search "
+          "that tells 'radius out of band' from 'no consensus')")
     rows: list[tuple[str, dict[str, Any]]] = []
 
     def ours(c: Any) -> Callable[[np.ndarray], tuple[float, float] | None]:
