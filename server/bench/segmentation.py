@@ -14,7 +14,8 @@ sheath, one run prints:
     ``cv2.HoughCircles`` (HOUGH_GRADIENT and HOUGH_GRADIENT_ALT) tuned on a separate seeded
     tuning set (grid over dp/param1/param2, maximising detection with at most 5 % false
     detections, same blur, radius band and depth band as ours): error, detection, false
-    detection, gross errors (> 1 mm) and time.
+    detection, gross errors (> 1 mm) and time;
+(d) the time to render one synthetic frame.
 
 OpenCV runs on one thread (``cv2.setNumThreads(1)``). Times are wall-clock per frame
 (``cpu`` columns: the thread's CPU time, less sensitive to other load on the machine).
@@ -310,6 +311,18 @@ def _bench(args: argparse.Namespace) -> int:
         print(f"{name:<52} {_fmt(r['mean'], '9.3f')} {_fmt(r['p95'], '8.3f')} {100 * r['detected']:>9.1f} "
               f"{100 * r['false']:>10.1f} {100 * r['gross']:>6.1f} {r['wall50']:>6.2f} {r['wall99']:>6.2f} "
               f"{r['cpu50']:>8.2f} {r['cpu99']:>8.2f}")
+
+    # (d) synthetic frame rendering (the simulator renders one frame per 40 ms cycle) ---------
+    rng_r = np.random.default_rng(args.seed + 7)
+    render_t: list[float] = []
+    for k in range(max(reps * len(vis) // 2, 50)):
+        tip = rng_r.uniform(-cfg.limits.position_max, cfg.limits.position_max, 2)
+        t0 = time.perf_counter()
+        renderer.render(tip, rng=rng_r, speed_m_s=rng_r.uniform(0, 0.02, 2), out_of_plane_m=0.0002 * (k % 3))
+        render_t.append((time.perf_counter() - t0) * 1e3)
+    print()
+    print(f"(d) UltrasoundRenderer.render: p50 {_pct(render_t, 50):.3f} ms, p99 {_pct(render_t, 99):.3f} ms "
+          f"over {len(render_t)} frames ({us.width_px}x{us.height_px}, clutter on)")
 
     # targets -------------------------------------------------------------------------------
     r0 = results.get(n0) or {"det": math.nan, "false": math.nan, "mean": math.nan, "p95": math.nan}
