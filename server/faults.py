@@ -256,8 +256,7 @@ def expectation(f: Fault, cfg: RadsConfig) -> Expectation:
     lost_recover = "start" if sc.stay_held else "auto"
     grace_frames = delay + (sc.lost_frames_hold + 2) / us.frame_rate
     k = f.kind
-    if k in ("dropout", "blank", "saturated", "noise", "nan_measurement") or (
-            k == "wrong_size" and f.params.get("variant", "half") != "frames_ok"):
+    if k in ("dropout", "blank", "saturated", "noise", "nan_measurement", "wrong_size"):
         n = _frames(f, cfg)
         if n >= sc.lost_frames_hold:
             return Expectation((lost,), allow=(div,), recover=lost_recover, grace=grace_frames,

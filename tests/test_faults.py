@@ -291,3 +291,27 @@ def test_faulty_frames_alters_only_its_window() -> None:
     assert times[7] < times[6] and times[8] > times[7]
     with pytest.raises(ValueError, match="kind"):
         src.add("blank", 0.0, 1.0, {})
+
+
+def test_faults_cli_prints_the_campaign_table(capsys: pytest.CaptureFixture[str]) -> None:
+    from server.cli import main
+
+    code = main(["faults", "run", "--seed", "3", "--count", "1", "--no-images", "--serial-every", "0",
+                 "--realtime-every", "0", "--no-record", "--kinds", "dropout,estop,invalid_config"])
+    out = capsys.readouterr().out
+    assert code == 0, out
+    for row in ("runs", "faults injected", "correct reactions", "worst intrusion",
+                "unhandled exceptions  0", "lost cycles           0", "PASS"):
+        assert row in out
+    assert main(["faults", "run", "--kinds", "gremlins"]) == 2
+
+
+def test_soak_cli_short_run(capsys: pytest.CaptureFixture[str]) -> None:
+    """A few simulated seconds of the soak (the benchmark itself is `rads soak --minutes 60`)."""
+    from server.cli import main
+
+    main(["soak", "--minutes", "0.1", "--no-images", "--command-every", "0.5", "--seed", "2"])
+    out = capsys.readouterr().out
+    assert "simulated        0.1 min (150 cycles" in out
+    assert "exceptions       0 (exception faults 0, escaped 0)" in out
+    assert "memory           RSS" in out and "error drift" in out and "deadline misses" in out
