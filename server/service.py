@@ -40,7 +40,9 @@ def prioritise_loop(priority: int = 50) -> str:
 
     The loop shares the GIL with uvicorn and viser; with the default 5 ms switch interval
     a busy web thread can delay a cycle start by several milliseconds. This sets
-    ``sys.setswitchinterval(0.5 ms)`` for the process and, when permitted (root or
+    ``sys.setswitchinterval(0.5 ms)`` for the process, freezes the objects of the start-up
+    (:func:`gc.freeze`, so a full collection no longer pauses for long), makes OpenCV and
+    OpenBLAS single-threaded (no waiting for lower-priority workers) and, when permitted (root or
     ``CAP_SYS_NICE``), ``SCHED_FIFO`` at ``priority`` for the thread named
     ``rads-control-loop``, else a nice value of -10, else nothing.
 
@@ -49,9 +51,19 @@ def prioritise_loop(priority: int = 50) -> str:
     str
         What was applied (for the start-up message).
     """
+    import gc
     import sys
 
     sys.setswitchinterval(GIL_SWITCH_INTERVAL)
+    # A full (generation 2) collection scans every live object while holding the GIL: with
+    # viser, FastAPI and the loop loaded that took hundreds of ms. Freeze what exists after
+    # start-up (it is never collected) so later full passes only scan newer objects.
+    gc.collect()
+    gc.freeze()
+    # Worker threads of OpenCV and OpenBLAS would run parallel sections of a cycle at a
+    # lower priority than the loop (the cycle then waits for a preempted worker): run them
+    # in the calling thread. The loop's matrices are small; nothing is lost.
+    _single_threaded_math()
     helpers = _raise_helper_threads()
     thread = next((t for t in threading.enumerate() if t.name == LOOP_THREAD_NAME), None)
     if thread is None or thread.native_id is None:
@@ -67,6 +79,34 @@ def prioritise_loop(priority: int = 50) -> str:
         return f"loop thread nice -10, {helpers}, GIL switch interval 0.5 ms"
     except (AttributeError, PermissionError, OSError):
         return "GIL switch interval 0.5 ms (no permission to raise the loop priority)"
+
+
+def _single_threaded_math() -> None:
+    """``cv2.setNumThreads(0)`` and OpenBLAS (numpy's bundled copy) to one thread; best effort."""
+    import ctypes
+
+    try:
+        import cv2
+
+        cv2.setNumThreads(0)
+    except ImportError:  # pragma: no cover - OpenCV is a dependency
+        pass
+    try:
+        with open("/proc/self/maps") as f:
+            libs = {line.split()[-1] for line in f if "openblas" in line.lower() and ".so" in line}
+    except OSError:
+        return
+    for path in libs:
+        try:
+            lib = ctypes.CDLL(path)
+        except OSError:
+            continue
+        for name in ("scipy_openblas_set_num_threads64_", "scipy_openblas_set_num_threads",
+                     "openblas_set_num_threads64_", "openblas_set_num_threads"):
+            fn = getattr(lib, name, None)
+            if fn is not None:
+                fn(ctypes.c_int(1))
+                break
 
 
 def _raise_helper_threads(rr_priority: int = 10, nice: int = -5) -> str:
@@ -282,8 +322,6 @@ class ConsoleProcess:
             )
             self._uvicorn = uvicorn.Server(config)
             self.service.start()
-            if self.realtime:
-                self.priority_note = prioritise_loop()
             self._api_thread = threading.Thread(
                 target=self._uvicorn.run, kwargs={"sockets": [self._sock]},
                 name="rads-api", daemon=True,
@@ -294,6 +332,10 @@ class ConsoleProcess:
                 if not self._api_thread.is_alive():
                     raise RuntimeError("the API server stopped during start-up")
                 time.sleep(0.02)
+            if self.realtime:
+                # after every server thread exists: they all get the helper priority, and
+                # the threads they start later inherit it
+                self.priority_note = prioritise_loop()
         except BaseException:
             self.stop()
             raise

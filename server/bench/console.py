@@ -59,6 +59,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=guarded(_main))
 
 
+class _GcWatch:
+    """Durations of the garbage collector's passes (any thread), by generation."""
+
+    def __init__(self) -> None:
+        self.t0 = 0.0
+        self.pauses: list[tuple[int, float]] = []
+
+    def __call__(self, phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            self.t0 = time.perf_counter()
+        else:
+            self.pauses.append((int(info.get("generation", 0)), time.perf_counter() - self.t0))
+
+    def summary(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for g in (0, 1, 2):
+            d = [p for gen, p in self.pauses if gen == g]
+            if d:
+                out[f"gen{g}"] = {"count": len(d), "max_ms": max(d) * 1e3}
+        return out
+
+
 class _Recorder:
     """Loop listener: cycle start times and compute times (runs in the loop thread; tiny)."""
 
@@ -67,12 +89,16 @@ class _Recorder:
         self.total_ms: collections.deque[float] = collections.deque(maxlen=200_000)
         self.overruns: collections.deque[int] = collections.deque(maxlen=200_000)
         self.cycles: collections.deque[int] = collections.deque(maxlen=200_000)
+        self.slowest: tuple[float, dict[str, float]] = (0.0, {})
 
     def __call__(self, snap: Any) -> None:
         self.t.append(snap.t)
         self.cycles.append(snap.cycle)
         st = snap.loop_stats
-        self.total_ms.append(float(st.stage_ms.get("total", 0.0)))
+        total = float(st.stage_ms.get("total", 0.0))
+        self.total_ms.append(total)
+        if total > self.slowest[0]:
+            self.slowest = (total, dict(st.stage_ms))
         self.overruns.append(int(st.overruns))
 
     def mark(self) -> int:
@@ -134,6 +160,62 @@ print(json.dumps({"requests": n, "errors": err, "rate_hz": n / dt, "latency_ms_p
 """
 
 
+def _thread_cpu() -> dict[str, float]:
+    """CPU seconds per thread of this process (Python thread names), from /proc."""
+    import os
+    import threading
+
+    names = {t.native_id: t.name for t in threading.enumerate()}
+    tick = os.sysconf("SC_CLK_TCK")
+    out: dict[str, float] = {}
+    try:
+        tids = os.listdir("/proc/self/task")
+    except OSError:
+        return out
+    for tid in tids:
+        try:
+            with open(f"/proc/self/task/{tid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        cpu = (int(fields[11]) + int(fields[12])) / tick
+        name = names.get(int(tid), "other")
+        name = "viser/asyncio/pool" if name.startswith(("Thread-", "ThreadPool", "asyncio", "AnyIO")) else name
+        out[name] = out.get(name, 0.0) + cpu
+    return out
+
+
+_BROWSERS = r"""
+import sys, time
+from playwright.sync_api import sync_playwright
+exe, args, n, urls, duration = sys.argv[1], sys.argv[2].split(), int(sys.argv[3]), sys.argv[4].split(), float(sys.argv[5])
+with sync_playwright() as pw:
+    browsers = [pw.chromium.launch(executable_path=exe, args=args) for _ in range(n)]
+    for b in browsers:
+        for u in urls:
+            b.new_page(viewport={"width": 1280, "height": 800}).goto(u)
+    print("ready", flush=True)
+    time.sleep(duration)
+    for b in browsers:
+        b.close()
+"""
+
+
+def _start_browsers(n: int, urls: list[str], duration: float) -> Any:
+    """Headless Chromium instances driven from their own process (not sharing our GIL/heap)."""
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _BROWSERS, CHROMIUM, " ".join(CHROMIUM_ARGS), str(n), " ".join(urls),
+         str(duration)], stdout=subprocess.PIPE, text=True)
+    line = proc.stdout.readline() if proc.stdout else ""
+    if "ready" not in line:
+        proc.kill()
+        raise CliError("the browser process did not start (is playwright installed?)")
+    return proc
+
+
 def _start_poller(url: str, hz: float, duration: float) -> Any:
     """The REST poller as its own process (a lab script), so it does not share our GIL."""
     import subprocess
@@ -174,23 +256,28 @@ def run_bench(cfg: Any, *, duration: float, baseline: float, browsers: int, page
             time.sleep(baseline)
             result["baseline"] = _phase(rec, a, rec.mark(), period,
                                         service.snapshot().loop_stats.jitter_p99)
-        from playwright.sync_api import sync_playwright
-
-        with sync_playwright() as pw:
-            opened = []
-            for _ in range(browsers):
-                b = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
-                for name in pages:
-                    page = b.new_page(viewport={"width": 1280, "height": 800})
-                    page.goto(proc.console_url if name == "console" else f"{proc.api_url}/")
-                    opened.append(page)
-                opened.append(b)
+        urls = [proc.console_url if name == "console" else f"{proc.api_url}/" for name in pages]
+        browsers_proc = _start_browsers(browsers, urls, duration + 6.0) if browsers > 0 else None
+        try:
             time.sleep(3.0)  # pages load and connect
             poller = _start_poller(f"{proc.api_url}/api/state", poll_hz, duration + 1.0)
             time.sleep(1.0)  # the poller process starts up
+            import gc
+
+            watch = _GcWatch()
+            gc.callbacks.append(watch)
+            rec.slowest = (0.0, {})
             a = rec.mark()
+            cpu0 = _thread_cpu()
             time.sleep(duration)
+            cpu1 = _thread_cpu()
             b_mark = rec.mark()
+            gc.callbacks.remove(watch)
+            result["slowest_cycle_stages_ms"] = {k: round(v, 2) for k, v in rec.slowest[1].items()}
+            result["gc"] = watch.summary()
+            result["thread_cpu_percent"] = {
+                k: round(100.0 * (v - cpu0.get(k, 0.0)) / duration, 1) for k, v in sorted(cpu1.items())
+                if v - cpu0.get(k, 0.0) > 0.005 * duration}
             out, _ = poller.communicate(timeout=30)
             try:
                 poll: dict[str, Any] = json.loads(out.strip().splitlines()[-1])
@@ -200,9 +287,10 @@ def run_bench(cfg: Any, *, duration: float, baseline: float, browsers: int, page
             result["poller"] = poll
             result["console_update_ms_mean"] = (
                 proc.console.update_seconds / max(proc.console.updates, 1) * 1e3 if proc.console else None)
-            for obj in opened[::-1]:
-                if hasattr(obj, "close"):
-                    obj.close()
+        finally:
+            if browsers_proc is not None:
+                browsers_proc.kill()
+                browsers_proc.communicate()
         result["final_mode"] = str(service.snapshot().mode)
     finally:
         proc.stop()
@@ -255,6 +343,15 @@ def _main(args: argparse.Namespace) -> int:
               f"p99 {pol.get('latency_ms_p99') or 0:.1f} ms")
         if res.get("console_update_ms_mean") is not None:
             print(f"3D console update: {res['console_update_ms_mean']:.2f} ms mean per tick")
+        if res.get("thread_cpu_percent"):
+            print("CPU per thread (loaded, % of one core): " + ", ".join(
+                f"{k} {v:.0f}" for k, v in res["thread_cpu_percent"].items()))
+        if res.get("slowest_cycle_stages_ms"):
+            print("slowest loaded cycle by stage [ms]: " + ", ".join(
+                f"{k} {v:.1f}" for k, v in res["slowest_cycle_stages_ms"].items() if v >= 0.05))
+        if res.get("gc"):
+            print("garbage collector (loaded): " + ", ".join(
+                f"{k} {v['count']}x max {v['max_ms']:.1f} ms" for k, v in res["gc"].items()))
         print(f"final mode: {res['final_mode']}")
         print(f"target ({res['target']}): {'PASS' if res['pass'] else 'FAIL'}")
     return 0 if res["pass"] else 1
