@@ -205,7 +205,7 @@ class UltrasoundConfig(_Section):
     slice_thickness: float = param(0.001, 1e-4, 0.01, doc="elevational slice thickness [m]")
     depth: float = param(0.04, 0.005, 0.3, doc="imaging depth [m]; rows deeper than this are black")
     smear_time: float = param(0.04, 0.0, 0.5, doc="effective exposure time of motion smear [s] (synthetic frames)")
-    fade_speed: float = param(0.02, 1e-4, 1.0, doc="tip speed at which the sheath echo is at half contrast [m/s]")
+    fade_speed: float = param(0.02, 1e-4, 1.0, doc="tip speed at which the one-way contrast halves (echo: a quarter) [m/s] (synthetic)")
     clutter_blobs: float = param(6.0, 0.0, 100.0, doc="mean number of bright clutter blobs per synthetic frame")
     clutter_lines: float = param(3.0, 0.0, 100.0, doc="mean number of clutter line segments per synthetic frame")
     gain_variation: float = param(0.15, 0.0, 0.5, doc="relative frame-to-frame gain/contrast variation (synthetic)")

@@ -263,3 +263,25 @@ def test_early_stop_gives_the_same_answer_with_fewer_hypotheses(renderer: Ultras
     assert np.hypot(full.x_px - early.x_px, full.y_px - early.y_px) < 0.2
     assert full.ransac_px is not None and len(full.ransac_px) == 3
     assert full.hypotheses == SEG.iterations > early.hypotheses > 0
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    h=st.integers(1, 300), w=st.integers(1, 400), seed=st.integers(0, 2**16),
+    kind=st.sampled_from(["uint8", "float", "uint16", "bgr", "sparse"]),
+)
+def test_never_raises_for_any_image_of_a_valid_shape(h: int, w: int, seed: int, kind: str) -> None:
+    rng = np.random.default_rng(seed)
+    if kind == "uint8":
+        img = rng.integers(0, 256, (h, w), dtype=np.uint8)
+    elif kind == "float":
+        img = rng.normal(0.5, 2.0, (h, w))
+    elif kind == "uint16":
+        img = rng.integers(0, 65536, (h, w), dtype=np.uint16)
+    elif kind == "bgr":
+        img = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    else:
+        img = (rng.random((h, w)) > 0.97).astype(np.uint8) * 255
+    det = segment_tip(img, SEG, US, R_SHEATH, window_center_px=[w / 2, h / 2])
+    assert det.found or det.reason in REASONS
+    assert det.timings["total"] >= 0
