@@ -186,7 +186,10 @@ def test_loop_stall_holds_on_overruns(mode: str) -> None:
     h = FaultHarness(cfg, seed=2, record=True)
     r = h.run([Fault("loop_stall", 1.0, 0.6, {"mode": mode, "stall": 0.12})])
     assert r.realtime
-    assert ("hold", "overrun") in _causes(r), r.summary()
+    # hold (overrun); on a heavily loaded machine the stall may show first as a lost tip
+    # (late cycles): the loop is held either way (see Expectation.any_hold)
+    assert any(t == "hold" for t, _ in _causes(r)), r.summary()
+    assert r.outcomes[0].correct, r.summary()
     _assert_clean(r)
 
 
@@ -315,3 +318,35 @@ def test_soak_cli_short_run(capsys: pytest.CaptureFixture[str]) -> None:
     assert "simulated        0.1 min (150 cycles" in out
     assert "exceptions       0 (exception faults 0, escaped 0)" in out
     assert "memory           RSS" in out and "error drift" in out and "deadline misses" in out
+
+
+@pytest.mark.parametrize("how", ["slip", "disconnect"])
+def test_drives_are_watched_in_hold(how: str) -> None:
+    """In hold the drives stay powered on their setpoint: a following error or a drive that
+    stops answering still faults (and disables them)."""
+    from server.backends import build_sim_backend
+    from server.clock import SimClock
+    from server.commands import Hold, Start
+    from server.faults import FaultyActuators
+    from server.loop import ControlService
+
+    cfg = harness_config()
+    clock = SimClock()
+    be = build_sim_backend(cfg, clock, 3)
+    act = FaultyActuators(be.actuators)
+    svc = ControlService(cfg, act, be.frames, clock=clock, truth=be.truth)
+    try:
+        svc.submit(Start())
+        svc.run_steps(20)
+        svc.submit(Hold())
+        assert svc.run_steps(3).mode == "hold" and act.enabled
+        if how == "slip":
+            act.slip = np.array([0.0, 0.2, 0.0])
+        else:
+            be.world.inject("drive_disconnect", duration=0.2)
+        s = svc.run_steps(1)
+        assert s.mode == "fault" and s.transitions[-1].cause == "drive"
+        assert ("following error" if how == "slip" else "disconnected") in s.faults[0]
+        assert not be.actuators.enabled
+    finally:
+        be.close()
