@@ -1082,7 +1082,8 @@ class FaultHarness:
         trs = self._window_transitions(st, st["end"] + exp.grace)
         out = FaultOutcome(f, exp, [f"{tr.target} ({tr.cause})" for tr in trs])
         problems: list[str] = []
-        pairs = [(tr.target, tr.cause) for tr in trs if tr.target != "tracking"]
+        # back to tracking, and the operator's own reset to idle, are not reactions
+        pairs = [(tr.target, tr.cause) for tr in trs if tr.target not in ("tracking", "idle")]
         met = any(p in exp.must for p in pairs)
         if exp.any_hold and not met:
             met = st.get("mode0") == "hold" or any(p[0] == "hold" for p in pairs)
