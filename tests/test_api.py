@@ -362,3 +362,44 @@ def test_recordings_router_is_mounted(rig, tmp_path):
         assert r.json() == []
     with TestClient(app, client=("10.9.9.9", 1)) as remote:
         assert remote.get("/api/recordings").status_code == 401
+
+
+# ---------------------------------------------------------------------- fuzzing
+
+
+def _json_values():
+    from hypothesis import strategies as st
+
+    scalars = st.none() | st.booleans() | st.integers(-10**6, 10**6) | st.floats(allow_nan=False, allow_infinity=False) \
+        | st.text(max_size=8)
+    return st.recursive(scalars, lambda c: st.lists(c, max_size=5) | st.dictionaries(
+        st.sampled_from(["x_mm", "y_mm", "enabled", "vertices_mm", "position_max_mm", "speed_max_mm_s",
+                         "kind", "radius_mm", "speed_mm_s", "waypoints", "t_s", "extra"]), c, max_size=4),
+        max_leaves=12)
+
+
+@pytest.mark.parametrize("method,path", [
+    ("PUT", "/api/desired"), ("PUT", "/api/ahv"), ("POST", "/api/regions"), ("PUT", "/api/limits"),
+    ("POST", "/api/trajectory"),
+])
+def test_fuzzed_bodies_never_crash_and_rejections_change_nothing(method, path):
+    from hypothesis import HealthCheck, given, settings
+
+    service, backend = build_service(_cfg(), clock=SimClock(), seed=5)
+    service.run_steps(2)
+    try:
+        with TestClient(create_app(service, token=TOKEN), client=LOOPBACK) as client:
+
+            @settings(max_examples=60, deadline=None, suppress_health_check=list(HealthCheck))
+            @given(body=_json_values())
+            def check(body):
+                before = fingerprint(service)
+                r = client.request(method, path, json=body, headers=AUTH)
+                assert r.status_code in (200, 201, 409, 422), (body, r.status_code, r.text)
+                if r.status_code == 422:
+                    assert r.json()["detail"], body
+                    assert fingerprint(service) == before, body
+
+            check()
+    finally:
+        backend.close()
