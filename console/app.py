@@ -207,7 +207,7 @@ class Console3D:
         if client is None:
             return
         try:
-            client.add_notification(title, body, auto_close_seconds=5.0, color=color)  # type: ignore[arg-type]
+            client.add_notification(title, body, auto_close_seconds=5.0, color=color)
         except Exception:  # noqa: BLE001 - a vanished client must not break the console
             pass
 
@@ -226,6 +226,10 @@ class Console3D:
             self._notify(client, "Rejected", f"{field}: {msg}" if field else msg, "red")
             return False
         return True
+
+    def _click(self, event: Any, command: Any) -> None:
+        """Button callback: submit ``command`` for the clicking browser."""
+        self._submit(event.client, command)
 
     def _on_connect(self, client: viser.ClientHandle) -> None:
         client.camera.position = (-38.0, -66.0, 72.0)
@@ -359,7 +363,7 @@ class Console3D:
         self._status = gui.add_markdown("**Mode:** –", order=0)
         estop = gui.add_button("E-STOP", color="red", icon=viser.Icon.ALERT_OCTAGON, order=1,
                                hint="disable the drives now")
-        estop.on_click(lambda e: self._submit(e.client, cmds.EStop()))
+        estop.on_click(lambda e: self._click(e, cmds.EStop()))
         with gui.add_folder("Control", order=2):
             row = gui.add_button_group("Mode", ("Start", "Hold", "Reset"))
 
@@ -392,15 +396,15 @@ class Console3D:
             self._vmax = gui.add_number("Tip speed max [mm/s]", lim.speed_max * MM, min=0.1,
                                         max=lim.speed_max * MM, step=0.5)
             apply = gui.add_button("Apply limits")
-            apply.on_click(lambda e: self._submit(
-                e.client, cmds.SetLimits(float(self._pmax.value) / MM, float(self._vmax.value) / MM)))
+            apply.on_click(lambda e: self._click(
+                e, cmds.SetLimits(float(self._pmax.value) / MM, float(self._vmax.value) / MM)))
             self._radius = gui.add_number("Circle radius [mm]", 6.0, min=0.1, max=lim.position_max * MM, step=0.5)
             self._cspeed = gui.add_number("Circle speed [mm/s]", 2.0, min=0.1, max=lim.speed_max * MM, step=0.5)
             circle = gui.add_button("Run circle")
-            circle.on_click(lambda e: self._submit(e.client, cmds.SetTrajectory(
+            circle.on_click(lambda e: self._click(e, cmds.SetTrajectory(
                 "circle", radius=float(self._radius.value) / MM, speed=float(self._cspeed.value) / MM)))
             stop = gui.add_button("Stop trajectory")
-            stop.on_click(lambda e: self._submit(e.client, cmds.SetTrajectory("none")))
+            stop.on_click(lambda e: self._click(e, cmds.SetTrajectory("none")))
 
         with gui.add_folder("Forbidden regions", order=4, expand_by_default=False):
             gui.add_markdown("Tick *Draw*, then click points on the image plane.")
@@ -409,7 +413,7 @@ class Console3D:
             @draw.on_update
             def _(event: viser.GuiEvent) -> None:
                 if event.client is not None:
-                    self._draw_mode[event.client_id] = bool(draw.value)
+                    self._draw_mode[event.client.client_id] = bool(draw.value)
 
             buttons = gui.add_button_group("Draft", ("Close", "Undo", "Clear"))
 
@@ -493,8 +497,8 @@ class Console3D:
         with server.atomic():
             phi, kappa = self.backbone.arc_parameters(np.array([est["x_mm"], est["y_mm"]]) / MM)
             pts = self.backbone.points_mm(phi, kappa)
-            self._body.points = Backbone.segments(pts)
-            self._tip.position = tuple(float(v) for v in pts[-1])
+            self._body.points = Backbone.segments(pts).astype(np.float32)
+            self._tip.position = (float(pts[-1][0]), float(pts[-1][1]), float(pts[-1][2]))
             self._trail.append((float(pts[-1][0]), float(pts[-1][1]), float(pts[-1][2])))
             trail = np.asarray(self._trail, dtype=np.float32)
             fade = np.linspace(0.15, 1.0, len(trail))[:, None]
@@ -560,20 +564,21 @@ class Console3D:
         key = (round(st["limits"]["position_max_mm"], 3), round(z_plane, 1))
         if key != self._limits_key:
             self._limits_key = key
-            self._box.points = box_segments(st["limits"]["position_max_mm"], z_plane - 3, z_plane + 3)
+            self._box.points = box_segments(
+                st["limits"]["position_max_mm"], z_plane - 3, z_plane + 3).astype(np.float32)
 
     def _sync_widgets(self, st: dict[str, Any]) -> None:
         d = (round(st["desired_mm"]["x_mm"], 3), round(st["desired_mm"]["y_mm"], 3))
         if d != self._desired_seen:
             self._desired_seen = d
-            self._desired_in.value = d
+            self._desired_in.value = d  # type: ignore[misc]  # viser's typed property has a setter
             pos = self._desired.position
             if abs(pos[0] - d[0]) > 1e-3 or abs(pos[1] - d[1]) > 1e-3:
                 self._desired.position = (d[0], d[1], float(pos[2]))
         v = bool(st["valve_compensation"])
         if v != self._valve_seen:
             self._valve_seen = v
-            self._ahv.value = v
+            self._ahv.value = v  # type: ignore[misc]
 
     def _update_numbers(self, st: dict[str, Any]) -> None:
         t = st["time_s"]

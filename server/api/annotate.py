@@ -126,7 +126,7 @@ def annotate(snap: Any, cfg: RadsConfig) -> NDArray[np.uint8]:
     x0 = int(round(x1 - scale_px))
     cv2.line(bgr, (x0, h - 18), (x1, h - 18), _WHITE, 2, aa)
     cv2.putText(bgr, "5 mm", (x0, h - 26), cv2.FONT_HERSHEY_SIMPLEX, 0.45, _WHITE, 1, aa)
-    return bgr
+    return np.asarray(bgr, dtype=np.uint8)
 
 
 def encode_jpeg(bgr: NDArray[np.uint8], quality: int = 80) -> bytes:

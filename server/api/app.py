@@ -435,7 +435,7 @@ def _mode(snap: Any) -> str:
 def _include_recordings(app: FastAPI, cfg: RadsConfig, auth: TokenAuth, directory: Path | None) -> None:
     """Mount engineer G's recordings router (``server/api/recordings_routes.py``) if present."""
     try:
-        from server.api import recordings_routes  # type: ignore[attr-defined]
+        from server.api import recordings_routes
     except ImportError:
         return
     make_router = getattr(recordings_routes, "make_router", None)

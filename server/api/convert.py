@@ -65,7 +65,7 @@ def regions_list(regions: Any) -> list[dict[str, Any]]:
     for rid, verts in items:
         v = np.asarray(getattr(verts, "vertices", verts), dtype=float) * MM
         out.append({"id": str(rid), "vertices_mm": [(float(x), float(y)) for x, y in v]})
-    out.sort(key=lambda r: r["id"])
+    out.sort(key=lambda r: str(r["id"]))
     return out
 
 
@@ -142,7 +142,7 @@ def _truth(truth: Any) -> dict[str, Any] | None:
 
 
 def _transitions(tr: Any) -> list[dict[str, Any]]:
-    out = []
+    out: list[dict[str, Any]] = []
     for item in list(tr or ())[-20:]:
         if isinstance(item, Mapping):
             out.append({str(k): (v if isinstance(v, (int, float, str, bool)) or v is None else str(v))

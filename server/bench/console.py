@@ -256,7 +256,7 @@ def run_bench(cfg: Any, *, duration: float, baseline: float, browsers: int, page
             time.sleep(baseline)
             result["baseline"] = _phase(rec, a, rec.mark(), period,
                                         service.snapshot().loop_stats.jitter_p99)
-        urls = [proc.console_url if name == "console" else f"{proc.api_url}/" for name in pages]
+        urls = [str(proc.console_url) if name == "console" else f"{proc.api_url}/" for name in pages]
         browsers_proc = _start_browsers(browsers, urls, duration + 6.0) if browsers > 0 else None
         try:
             time.sleep(3.0)  # pages load and connect
