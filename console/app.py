@@ -296,6 +296,10 @@ class Console3D:
                                    cast_shadow=False, receive_shadow=False)
         self._ref = sc.add_icosphere("/targets/reference", radius=0.8, color=(63, 184, 214), position=(0, 0, z0))
         self._valve = sc.add_icosphere("/targets/valve", radius=0.6, color=(231, 101, 231), position=(0, 0, z0))
+        self._measured = sc.add_icosphere("/targets/measured", radius=0.5, color=(79, 209, 106),
+                                          position=(0, 0, z0), visible=False)
+        self._predicted = sc.add_line_segments("/targets/predicted", np.zeros((1, 2, 3), np.float32),
+                                               colors=(63, 184, 214), thickness=0.25, visible=False)
         self._desired = sc.add_transform_controls(
             "/targets/desired", scale=5.0, active_axes=(True, True, False), disable_rotations=True,
             disable_sliders=False, position=(0.0, 0.0, z0 + 0.5), depth_test=False,
@@ -361,6 +365,10 @@ class Console3D:
         gui = server.gui
         gui.configure_theme(dark_mode=True, control_width="large", brand_color=(63, 184, 214))
         self._status = gui.add_markdown("**Mode:** –", order=0)
+        gui.add_markdown(
+            "<small>yellow: tip (EKF) + trail · green: segmented tip · cyan: reference and MPC "
+            "prediction · white: desired r_d (drag the gizmo) · magenta: valve · red: forbidden"
+            "</small>", order=0.5)
         estop = gui.add_button("E-STOP", color="red", icon=viser.Icon.ALERT_OCTAGON, order=1,
                                hint="disable the drives now")
         estop.on_click(lambda e: self._click(e, cmds.EStop()))
@@ -514,6 +522,18 @@ class Console3D:
             if valve is not None:
                 self._valve.position = (valve["x_mm"], valve["y_mm"], z_plane)
             self._image.position = (float(self._image_centre[0]), float(self._image_centre[1]), z_plane)
+            meas = st["measured_tip_mm"]
+            self._measured.visible = meas is not None
+            if meas is not None:
+                self._measured.position = (meas["x_mm"], meas["y_mm"], z_plane + 0.2)
+            pred = getattr(snap, "predicted", None)
+            if pred is not None and np.asarray(pred).ndim == 2 and len(pred) >= 2:
+                p = np.asarray(pred, dtype=float)[:, :2] * MM
+                p3 = np.column_stack([p, np.full(len(p), z_plane + 0.3)])
+                self._predicted.points = Backbone.segments(p3).astype(np.float32)
+                self._predicted.visible = True
+            else:
+                self._predicted.visible = False
             if st.get("stage_z_mm") is not None:
                 self._stage_last = float(st["stage_z_mm"])
             self._stage_label.text = f"stage z = {self._stage_last:+.1f} mm"
