@@ -155,6 +155,19 @@ def _streamer(ws_url: str, send_commands: bool, out: dict[str, Any]) -> None:
     out["cycles"].append(cycles)
 
 
+def _wait_mode(service: Any, mode: str, cycles: int = 100) -> bool:
+    """Wait (bounded by loop cycles, not by time) until the loop publishes ``mode``."""
+    import time
+
+    start = service.snapshot().cycle
+    guard = time.monotonic() + 60.0  # only against a dead loop; never the test's verdict
+    while service.snapshot().cycle < start + cycles and service.running and time.monotonic() < guard:
+        if service.snapshot().mode == mode:
+            return True
+        time.sleep(0.005)
+    return service.snapshot().mode == mode
+
+
 def test_many_clients_command_and_stream_at_once(server: Any, capfd: pytest.CaptureFixture[str]) -> None:
     proc, service, cfg, seen, events, logs = server
     base = proc.api_url
@@ -194,10 +207,14 @@ def test_many_clients_command_and_stream_at_once(server: Any, capfd: pytest.Capt
     with httpx.Client(base_url=base, headers=AUTH, timeout=10.0) as a, \
             httpx.Client(base_url=base, headers=AUTH, timeout=10.0) as b:
         assert a.post("/api/estop").status_code == 200
+        assert _wait_mode(service, "estop") and not service.actuators.enabled
         assert b.post("/api/start").status_code == 409
         assert httpx.post(f"{base}/api/reset").status_code == 401
+        assert b.get("/api/state").json()["mode"] == "estop"
         assert b.post("/api/reset").status_code == 200
+        assert _wait_mode(service, "idle")
         assert b.post("/api/start").status_code == 200
+        assert _wait_mode(service, "tracking")
     snap = service.snapshot()
     stats = snap.loop_stats
     with capfd.disabled():
