@@ -272,6 +272,10 @@ def _run(args: argparse.Namespace) -> int:
     lines.append("targets          " + ("met" if ok else "NOT met") + " (no exception, no deadline miss, "
                  f"growth < {GROWTH_LIMIT_MB:.0f} MB)")
     print("\n".join(lines))
+    over = np.flatnonzero(cpu > period * 1e3)
+    if over.size:
+        print("  cycles over T_s (CPU): " + ", ".join(
+            f"{i} (t={i * period:.1f} s, {cpu[i]:.1f} ms)" for i in over[:8]))
     for tr in exc_faults[:5]:
         print(f"  exception at t={tr.t:.2f} s: {tr.message}")
     for e in escaped[:5]:
