@@ -361,7 +361,7 @@ class HysteresisConfig(_Section):
     enabled: bool = param(True, doc="apply the compensation")
     alpha_plus: tuple[float, ...] = param((0.02, 0.02), -1.0, 1.0, length=2, doc="upper contact position per pulley [rad]")
     alpha_minus: tuple[float, ...] = param((-0.02, -0.02), -1.0, 1.0, length=2, doc="lower contact position per pulley [rad]")
-    velocity_threshold: float = param(0.01, 0.0, 100.0, doc="pulley speed below which no switch happens [rad/s] (closed-loop tuned: 0.05 lets slow reversals creep through the play)")
+    velocity_threshold: float = param(0.0, 0.0, 100.0, doc="pulley speed below which no switch happens [rad/s]; 0 (closed-loop default): exact inverse of the play; > 0 suppresses chatter but lets slow reversals creep through the play, and the late switch then jumps the tip")
 
 
 @dataclass(frozen=True)
