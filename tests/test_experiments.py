@@ -126,3 +126,17 @@ def test_cli_compare_and_errors(tmp_path: Path, capsys: pytest.CaptureFixture[st
     assert main(["experiment", "circle", "--repetitions", "0"]) == 2
     assert "--repetitions" in capsys.readouterr().err
     assert main(["experiment", "ahv", "--duration", "1", "--skip", "2"]) == 2
+
+
+def test_ecg_beat_rephasing_helps_when_the_heart_is_faster_than_the_model() -> None:
+    """True heart 10% faster than the a-priori valve model: re-phasing on the ECG beats
+    (heart.beat_trigger) keeps the MPC's preview in phase."""
+    from rads_core.config import replace
+
+    eps = {}
+    for trigger in (False, True):
+        cfg = replace(CFG, heart={"rate_scale": 1.1, "beat_trigger": trigger})
+        eps[trigger] = compute_metrics(run_once("ahv", cfg, seed=4, duration=8.0, skip=3.0,
+                                                images=False)).eps
+    assert eps[True] < 0.5 * eps[False]
+    assert eps[True] < 1.2e-3
