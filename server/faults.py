@@ -854,13 +854,16 @@ class FaultHarness:
 
     # ------------------------------------------------------------------ injection
 
-    def _inject(self, f: Fault, t: float) -> None:
-        """Open fault ``f`` now (loop time ``t``)."""
+    def _inject(self, f: Fault, t: float, t_now: float | None = None) -> None:
+        """Open fault ``f`` for the next cycle (loop time ``t``; ``t_now`` is the cycle that
+        just ended: reactions are looked for in any later cycle, which on the real clock may
+        start a little before ``t_now + T_s``)."""
         be, k, cfg = self.backend, f.kind, self.cfg
         world = be.world
         end = t + f.duration
         fp = 1.0 / cfg.ultrasound.frame_rate
-        state: dict[str, Any] = {"t0": t, "end": end, "mode0": self.service.snapshot().mode}
+        t0 = t if t_now is None else min(t, t_now + 1e-9)
+        state: dict[str, Any] = {"t0": t0, "end": end, "mode0": self.service.snapshot().mode}
         self._active[id(f)] = state
         if k in _WORLD_FRAME_KINDS:
             wk = _WORLD_FRAME_KINDS[k]
@@ -1055,7 +1058,7 @@ class FaultHarness:
             fid = id(f)
             if fid not in self._opened and t_rel + period >= f.at - 1e-9:
                 self._opened.add(fid)
-                self._inject(f, t_next)
+                self._inject(f, t_next, snap.t)
             st = self._active.get(fid)
             if st is None:
                 continue
