@@ -633,8 +633,10 @@ def random_schedule(
                          f"{' with the real-time clock' if realtime_ok else ''}")
     out: list[Fault] = []
     t = lead
-    for _ in range(int(count)):
-        k = str(rng.choice(pool))
+    first = [k for k in pool if KINDS[k].needs != "any"]
+    for i in range(int(count)):
+        # a fake-serial (or real-time) run starts with a fault only it can inject
+        k = str(rng.choice(first if i == 0 and first else pool))
         params: dict[str, Any] = {}
         if k in ("dropout", "blank", "saturated", "noise", "wrong_size", "nan_measurement",
                  "frozen", "decoy"):
@@ -1469,15 +1471,16 @@ def run_campaign(
     mixing ``faults_per_run`` random faults (plus one ``invalid_config`` start-up check).
 
     Every ``serial_every``-th run uses the fake-serial backend (F's fake drives on ptys:
-    garbage, slow, silent replies, latched faults, hang-ups), every ``realtime_every``-th
-    run the real clock and the loop thread with a ``loop_stall`` (0 disables either).
+    garbage, slow, silent replies, latched faults, hang-ups; its first fault is always one
+    of those), every ``realtime_every``-th run (offset by 3) the real clock and the loop
+    thread with a ``loop_stall`` on the simulator with position frames (0 disables either).
     """
     results: list[RunResult] = []
     for i in range(int(count)):
         s = int(seed) + i
         rng = np.random.default_rng([s, 5])
         backend = "fake-serial" if serial_every and i % serial_every == serial_every - 1 else "sim"
-        realtime = bool(realtime_every) and i % realtime_every == realtime_every - 1
+        realtime = bool(realtime_every) and (i + 3) % realtime_every == 0
         sched = random_schedule(rng, cfg, count=faults_per_run, kinds=kinds, backend=backend,
                                 realtime_ok=False)
         if realtime and (kinds is None or "loop_stall" in kinds):
