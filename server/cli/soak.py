@@ -238,6 +238,8 @@ def _run(args: argparse.Namespace) -> int:
     drive_faults = [tr for tr in transitions if tr.cause == "drive"]
     misses_wall = int(np.count_nonzero(totals > period * 1e3))
     misses = int(np.count_nonzero(cpu > period * 1e3))
+    warm = int(round(1.0 / period))  # the first second: renderer set-up, first full-frame search
+    misses_warm = int(np.count_nonzero(cpu[:warm] > period * 1e3))
     med = [float(np.median(e)) * 1e3 if e else math.nan for e in errors_by_min[: max(1, ran // per_min)]]
     good = [(i, m) for i, m in enumerate(med) if math.isfinite(m)]
     slope = float(np.polyfit([i for i, _ in good], [m for _, m in good], 1)[0]) if len(good) >= 2 else 0.0
@@ -254,6 +256,7 @@ def _run(args: argparse.Namespace) -> int:
         f"error drift      median |tip - reference| minute 1: {med[0]:.3f} mm, last: {med[-1]:.3f} mm, "
         f"worst minute {max((m for _, m in good), default=math.nan):.3f} mm, slope {slope:+.4f} mm/min",
         f"deadline misses  {misses} cycles needing more than T_s = {period * 1e3:.0f} ms of CPU "
+        f"({misses_warm} of them in the first second) "
         f"(thread time per cycle p50 {np.percentile(cpu, 50):.2f} ms, p99 {np.percentile(cpu, 99):.2f} ms, "
         f"max {cpu.max():.2f} ms); wall clock: {misses_wall} over T_s (loop's own stage timer p50 "
         f"{np.percentile(totals, 50):.2f} ms, p99 {np.percentile(totals, 99):.2f} ms, max {totals.max():.2f} ms;"
