@@ -179,7 +179,9 @@ class Fault:
         ``variant`` (wrong_size: ``half``, ``double``, ``channels2``, ``flat``),
         ``back`` [s] (backwards), ``drive`` 0..2 (fake-serial kinds), ``slip`` [rad]
         (position_error), ``mode`` (loop_stall: ``callback`` or ``thread``), ``stall`` [s]
-        (loop_stall per cycle), ``config`` index into :data:`INVALID_CONFIGS`.
+        (loop_stall per cycle), ``config`` index into :data:`INVALID_CONFIGS`,
+        ``target_x`` [m] (region_jump: explicit jump target; default: one whose valve sweep
+        stays 0.5 mm inside the box).
     """
 
     kind: str
@@ -970,9 +972,15 @@ class FaultHarness:
 
             return not any(bool(ConvexRegion(v).contains(q)) for v in regions for q in pts)
 
-        if not fair(s):
-            s = -s
-        p0, a, b, target = plan(s)
+        if "target_x" in f.params:  # an explicit jump target [m] (may sweep beyond the box)
+            tx = float(f.params["target_x"])
+            s = 1.0 if tx > 0 else -1.0
+            p0, a, b, _ = plan(s)
+            target = tx
+        else:
+            if not fair(s):
+                s = -s
+            p0, a, b, target = plan(s)
         state.update(phase=0, p0=p0, wall=(a, b), target=np.array([target, 0.0]), valve=valve,
                      verts=((a, -pmax), (b, -pmax), (b, pmax), (a, pmax)),
                      region=None, inside_rejected=False, jump_accepted=False)
