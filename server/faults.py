@@ -227,7 +227,8 @@ class Expectation:
     any_hold : bool
         ``must`` is also met by a hold for another cause in the window, or by the run
         already being held when the fault starts (a loop stall on a loaded machine may
-        first show as a lost tip; a held loop cannot be held again).
+        first show as a lost tip; a held loop cannot be held again, and a held loop runs
+        no controller, so an injected NaN or QP failure never reaches the drives).
     """
 
     must: tuple[tuple[str, str], ...]
@@ -303,13 +304,13 @@ def expectation(f: Fault, cfg: RadsConfig) -> Expectation:
     if k == "qp_failure":
         n = max(1, int(round(f.duration / period)))
         if n >= sc.qp_failures_hold:
-            return Expectation((("hold", "qp_failure"),), recover="start", grace=2 * period,
+            return Expectation((("hold", "qp_failure"),), recover="start", grace=2 * period, any_hold=True,
                                text=f"{n} QP failures >= {sc.qp_failures_hold}: hold (qp_failure)")
         return Expectation((), recover="start", grace=2 * period,
                            text=f"{n} QP failures < {sc.qp_failures_hold}: keep tracking")
     if k == "nan_command":
         return Expectation((("hold", "non_finite"),), recover="start", grace=2 * period,
-                           text="hold (non_finite)")
+                           any_hold=True, text="hold (non_finite)")
     if k == "estop":
         return Expectation((("estop", "estop"),), recover="reset", grace=period, disabled=True,
                            text="estop in the next cycle, drives disabled, only reset leaves it")
@@ -810,9 +811,9 @@ class FaultHarness:
 
         def compute(inp: Any) -> Any:
             out = orig(inp)
-            t = float(inp.t)
+            cycle = svc.snapshot().cycle + 1  # the cycle computing now
             for w in self._loop_windows:
-                if w.start <= t < w.end:
+                if w.start <= cycle < w.end:
                     if w.kind == "qp_failure":
                         out = dataclasses.replace(out, ok=False, a=np.zeros(2),
                                                   u_next=np.asarray(inp.u, float).copy(),
@@ -901,7 +902,10 @@ class FaultHarness:
             self._gone.add(i)  # its motor cannot be told anything any more
             world.fake_drives[i].hangup()
         elif k in ("qp_failure", "nan_command"):
-            self._loop_windows.append(_Window(k, t - 1e-9, end - 1e-9, f.params))
+            # in cycles (the real clock's cycle times jitter): the next n cycles
+            c0 = self.service.snapshot().cycle + 1
+            n = max(1, int(round(f.duration / cfg.loop.period)))
+            self._loop_windows.append(_Window(k, c0, c0 + n, f.params))
         elif k == "loop_stall":
             state["stall"] = float(f.params.get("stall", 2.5 * cfg.loop.period))
             state["mode"] = str(f.params.get("mode", "callback"))
