@@ -719,6 +719,13 @@ class _ListRecorder:
 class FaultHarness:
     """Run a fault schedule through the real control loop and check every reaction.
 
+    Examples
+    --------
+    >>> h = FaultHarness(harness_config(), seed=1)  # doctest: +SKIP
+    >>> r = h.run([Fault("dropout", 1.0, 0.32), Fault("estop", 3.0, 0.04)])  # doctest: +SKIP
+    >>> r.ok, r.worst_intrusion, r.lost_cycles  # doctest: +SKIP
+    (True, 0.0, 0)
+
     Parameters
     ----------
     cfg : RadsConfig
@@ -730,9 +737,10 @@ class FaultHarness:
         ``sim`` (SimWorld) or ``fake-serial`` (F's fake drives on ptys, SimWorld behind).
     record_dir : path, optional
         Where the HDF5 session recording goes (default: a temporary directory, deleted
-        after the check). ``None`` with ``record=False``: an in-memory cycle list.
+        after the check).
     record : bool
-        Record the session with G's :class:`~server.recording.writer.SessionRecorder`.
+        Record the session with G's :class:`~server.recording.writer.SessionRecorder`
+        (False: count the recorded cycles in memory only).
     truth_substeps : int
         Ground-truth samples per cycle (simulated clock only; >= 1).
     controller : str
