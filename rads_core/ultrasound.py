@@ -273,8 +273,9 @@ class UltrasoundRenderer:
         r = np.sqrt(dxp * dxp + dyp * dyp)
         # wall band between rp - band and rp with 1-px soft edges (sub-pixel exact)
         band = self._band_px
-        outer = 1.0 / (1.0 + np.exp((r - rp) / 0.45))
-        inner = 1.0 / (1.0 + np.exp(((rp - band) - r) / 0.45))
+        # logistic edges; arguments clipped so exp cannot overflow float32 far from the wall
+        outer = 1.0 / (1.0 + np.exp(np.clip((r - rp) / 0.45, -60.0, 60.0)))
+        inner = 1.0 / (1.0 + np.exp(np.clip(((rp - band) - r) / 0.45, -60.0, 60.0)))
         wall = outer * inner
         # specular: strongest where the surface faces the transducer (dy < 0, up)
         cos_t = np.clip(-dyp / np.maximum(r, 1e-3), -1.0, 1.0)
