@@ -277,6 +277,7 @@ class ConsoleProcess:
         self.realtime = bool(realtime)
         self.priority_note = "default scheduling"
         self.console: Any = None
+        self.igtl: Any = None
         self._uvicorn: Any = None
         self._api_thread: threading.Thread | None = None
         self._sock: socket.socket | None = None
@@ -314,6 +315,13 @@ class ConsoleProcess:
                 except ConsolePortInUse as exc:
                     self.console = None
                     raise PortInUseError(str(exc)) from None
+            from server.igtl import IgtlError, attach_igtl
+
+            # OpenIGTLink bridge (off unless [igtl] enabled); never blocks the loop
+            try:
+                self.igtl = attach_igtl(self.cfg, self.service)
+            except IgtlError as exc:
+                raise PortInUseError(str(exc)) from None
             app = create_app(self.service, token=self.token, cfg=self.cfg,
                              console_url=self.console_url)
             config = uvicorn.Config(
@@ -363,6 +371,11 @@ class ConsoleProcess:
             self._sock.close()
         if self.console is not None:
             self.console.stop()
+        if self.igtl is not None:
+            try:
+                self.igtl.close()
+            except Exception:  # noqa: BLE001
+                pass
         if hasattr(self.service, "close"):
             try:
                 self.service.close()

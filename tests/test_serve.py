@@ -70,3 +70,46 @@ def test_serve_rejects_an_unknown_backend():
     out, err = proc.communicate(timeout=60)
     assert proc.returncode == 2
     assert "warp-drive" in err and "sim" in err
+
+
+def test_serve_publishes_openigtlink_when_enabled(tmp_path):
+    """``[igtl] enabled`` makes ``rads serve`` publish the tip TRANSFORM and the IMAGE."""
+    import pyigtl
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        igtl_port = s.getsockname()[1]
+    cfg = tmp_path / "igtl.toml"
+    cfg.write_text(f"[igtl]\nenabled = true\nport = {igtl_port}\n")
+    proc = _serve("--api-port", "0", "--no-console", "--no-realtime", "--config", str(cfg))
+    client = None
+    try:
+        lines: list[str] = []
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            if "Press Ctrl-C" in line:
+                break
+        text = "".join(lines)
+        assert f"OpenIGTLink: 127.0.0.1:{igtl_port}" in text, text
+        client = pyigtl.OpenIGTLinkClient(host="127.0.0.1", port=igtl_port, start_now=True)
+        seen: dict[str, object] = {}
+        for device in ("SheathTipToProbe", "Image_Reference"):
+            msg = client.wait_for_message(device, timeout=30)
+            if msg is not None:
+                seen[device] = msg
+        assert {"SheathTipToProbe", "Image_Reference"} <= set(seen), sorted(seen)
+        assert seen["SheathTipToProbe"].message_type == "TRANSFORM"
+        assert seen["Image_Reference"].message_type == "IMAGE"
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=30)
+    finally:
+        if client is not None:
+            client.stop()
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0

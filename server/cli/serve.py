@@ -108,6 +108,9 @@ def _serve(args: argparse.Namespace) -> int:
         if proc.console_url:
             print(f"  3D console: {proc.console_url}", flush=True)
         source = "generated" if generated else "from RADS_TOKEN"
+        if proc.igtl is not None:
+            print(f"  OpenIGTLink: {cfg.igtl.host}:{proc.igtl.port} "
+                  f"({cfg.igtl.tip_device}, {cfg.igtl.image_device})", flush=True)
         print(f"  access token ({source}): {token}", flush=True)
         print(f"  scheduling: {proc.priority_note}", flush=True)
         if recorder is not None:
