@@ -78,6 +78,9 @@ __all__ = [
     "harness_config",
     "INVALID_CONFIGS",
     "SAFETY_TOLERANCE",
+    "SETTLE",
+    "run_campaign",
+    "schedule_end",
 ]
 
 #: Seconds after the recovery action by which the run must be tracking again [s].

@@ -350,3 +350,37 @@ def test_drives_are_watched_in_hold(how: str) -> None:
         assert not be.actuators.enabled
     finally:
         be.close()
+
+
+def test_a_hold_recovers_when_every_measurement_is_gated() -> None:
+    """In a lost-tip hold the estimator drifts 4 mm off (as when a starved loop thread
+    predicts over missed periods): every measurement is then gated, yet the motors are
+    still, so the loop re-anchors the estimator and the hold recovers (it used to stay held
+    for ever)."""
+    from server.backends import build_sim_backend
+    from server.clock import SimClock
+    from server.commands import SetValveCompensation, Start
+    from server.loop import ControlService
+
+    cfg = harness_config()
+    clock = SimClock()
+    be = build_sim_backend(cfg, clock, 5)
+    svc = ControlService(cfg, be.actuators, be.frames, clock=clock, truth=be.truth)
+    try:
+        svc.submit(SetValveCompensation(False))
+        svc.submit(Start())
+        svc.run_steps(30)
+        be.world.inject("dropout", start=clock.now() + cfg.loop.period, frames=8)
+        snaps = [svc.run_steps(1) for _ in range(12)]
+        assert snaps[-1].mode == "hold" and snaps[-1].hold_reason == "lost_tip"
+        ekf = svc.ekf  # the estimate drifts 4 mm off, with its (small) covariance kept
+        ekf.x[ekf._sb] += np.array([0.004, 0.0])
+        ekf._xs[:, ekf._sb] += np.array([0.004, 0.0])
+        snaps = [svc.run_steps(1) for _ in range(40)]
+        assert any(s.gated for s in snaps)
+        assert snaps[-1].mode == "tracking", [s.mode for s in snaps]
+        assert any("re-anchored" in e for e in snaps[-1].events)
+        tip = np.asarray(snaps[-1].truth["tip"][:2])
+        assert np.all(np.abs(tip) <= cfg.limits.position_max)
+    finally:
+        be.close()
