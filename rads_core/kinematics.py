@@ -36,9 +36,10 @@ leading batch shape.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Literal, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -820,6 +821,31 @@ def _check_param(parametrisation: str) -> None:
         )
 
 
+_R = TypeVar("_R")
+_PairFn = Callable[[SheathGeometry, FloatArray, FloatArray], _R]
+
+
+def _dispatch(
+    geom: SheathGeometry,
+    name: str,
+    value: ArrayLike,
+    parametrisation: str,
+    curvature_fn: _PairFn[_R],
+    arc_fn: _PairFn[_R],
+) -> _R:
+    """Validate ``parametrisation`` and ``value`` (shape (..., 2), called ``name`` in
+    errors), then apply ``curvature_fn`` or ``arc_fn`` to its two trailing components."""
+    _check_param(parametrisation)
+    va = _f(value)
+    _check_last2(name, va)
+    fn = curvature_fn if parametrisation == "curvature" else arc_fn
+    return fn(geom, va[..., 0], va[..., 1])
+
+
+def _stack(pair: tuple[FloatArray, FloatArray]) -> FloatArray:
+    return np.stack(pair, axis=-1)
+
+
 def input_to_tip(geom: SheathGeometry, u: ArrayLike, parametrisation: str = "curvature") -> FloatArray:
     """Tip position from the control input ``u`` (eq. 12).
 
@@ -835,12 +861,7 @@ def input_to_tip(geom: SheathGeometry, u: ArrayLike, parametrisation: str = "cur
     ndarray, shape (..., 3)
         Tip position [m].
     """
-    _check_param(parametrisation)
-    ua = _f(u)
-    _check_last2("u", ua)
-    if parametrisation == "curvature":
-        return tip_position_curvature(geom, ua[..., 0], ua[..., 1])
-    return tip_position(geom, ua[..., 0], ua[..., 1])
+    return _dispatch(geom, "u", u, parametrisation, tip_position_curvature, tip_position)
 
 
 def input_jacobian(geom: SheathGeometry, u: ArrayLike, parametrisation: str = "curvature") -> FloatArray:
@@ -856,12 +877,7 @@ def input_jacobian(geom: SheathGeometry, u: ArrayLike, parametrisation: str = "c
     -------
     ndarray, shape (..., 3, 2)
     """
-    _check_param(parametrisation)
-    ua = _f(u)
-    _check_last2("u", ua)
-    if parametrisation == "curvature":
-        return jacobian_curvature(geom, ua[..., 0], ua[..., 1])
-    return jacobian(geom, ua[..., 0], ua[..., 1])
+    return _dispatch(geom, "u", u, parametrisation, jacobian_curvature, jacobian)
 
 
 def input_to_pulleys(geom: SheathGeometry, u: ArrayLike, parametrisation: str = "curvature") -> FloatArray:
@@ -877,14 +893,7 @@ def input_to_pulleys(geom: SheathGeometry, u: ArrayLike, parametrisation: str = 
     -------
     ndarray, shape (..., 2)
     """
-    _check_param(parametrisation)
-    ua = _f(u)
-    _check_last2("u", ua)
-    if parametrisation == "curvature":
-        px, py = pulleys_from_curvature(geom, ua[..., 0], ua[..., 1])
-    else:
-        px, py = pulleys_from_arc(geom, ua[..., 0], ua[..., 1])
-    return np.stack([px, py], axis=-1)
+    return _stack(_dispatch(geom, "u", u, parametrisation, pulleys_from_curvature, pulleys_from_arc))
 
 
 def input_from_pulleys(geom: SheathGeometry, psi: ArrayLike, parametrisation: str = "curvature") -> FloatArray:
@@ -901,14 +910,7 @@ def input_from_pulleys(geom: SheathGeometry, psi: ArrayLike, parametrisation: st
     ndarray, shape (..., 2)
         ``[cx, cy]`` or ``[phi, kappa]`` (``kappa >= 0``).
     """
-    _check_param(parametrisation)
-    pa = _f(psi)
-    _check_last2("psi", pa)
-    if parametrisation == "curvature":
-        a, b = curvature_from_pulleys(geom, pa[..., 0], pa[..., 1])
-    else:
-        a, b = arc_from_pulleys(geom, pa[..., 0], pa[..., 1])
-    return np.stack([a, b], axis=-1)
+    return _stack(_dispatch(geom, "psi", psi, parametrisation, curvature_from_pulleys, arc_from_pulleys))
 
 
 def input_from_tip(geom: SheathGeometry, xy: ArrayLike, parametrisation: str = "curvature") -> FloatArray:
@@ -930,11 +932,4 @@ def input_from_tip(geom: SheathGeometry, xy: ArrayLike, parametrisation: str = "
     UnreachableError
         Beyond :attr:`SheathGeometry.reachable_radius`.
     """
-    _check_param(parametrisation)
-    xa = _f(xy)
-    _check_last2("xy", xa)
-    if parametrisation == "curvature":
-        a, b = curvature_from_tip(geom, xa[..., 0], xa[..., 1])
-    else:
-        a, b = arc_from_tip(geom, xa[..., 0], xa[..., 1])
-    return np.stack([a, b], axis=-1)
+    return _stack(_dispatch(geom, "xy", xy, parametrisation, curvature_from_tip, arc_from_tip))
