@@ -14,20 +14,14 @@ Figures depend on the machine load (the development machine has 2 shared cores).
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from typing import Any
 
 import numpy as np
 
+from server.bench._report import summary, write_json
 from server.cli._common import CliError, add_config_argument, guarded, load_config
-
-
-def _pct(a: list[float] | np.ndarray, q: float) -> float:
-    arr = np.asarray(a, dtype=float)
-    arr = arr[np.isfinite(arr)]
-    return float(np.percentile(arr, q)) if arr.size else float("nan")
 
 
 def run_bench(cfg: Any, *, cycles: int, seed: int, controller: str, images: bool,
@@ -93,13 +87,10 @@ def run_bench(cfg: Any, *, cycles: int, seed: int, controller: str, images: bool
         "controller": controller,
         "case": case,
         "clock": "monotonic (loop thread)" if realtime else "simulated (run_steps)",
-        "stages_ms": {k: {"p50": _pct(v, 50), "p99": _pct(v, 99)} for k, v in stage.items()
-                      if k != "total"},
-        "segmentation_sub_ms": {k: {"p50": _pct(v, 50), "p99": _pct(v, 99)}
-                                for k, v in seg_sub.items()},
-        "cycle_ms": {"p50": _pct(total, 50), "p99": _pct(total, 99), "max": _pct(total, 100)},
-        "cycle_without_sim_frame_ms": {"p50": _pct(loop_only, 50), "p99": _pct(loop_only, 99),
-                                       "max": _pct(loop_only, 100)},
+        "stages_ms": {k: summary(v, finite_only=True) for k, v in stage.items() if k != "total"},
+        "segmentation_sub_ms": {k: summary(v, finite_only=True) for k, v in seg_sub.items()},
+        "cycle_ms": summary(total, with_max=True, finite_only=True),
+        "cycle_without_sim_frame_ms": summary(loop_only, with_max=True, finite_only=True),
         "tracking_fraction": float(np.mean([m == "tracking" for m in modes])) if modes else 0.0,
         "wall_s": wall,
     }
@@ -138,14 +129,10 @@ def _run(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)
     res = run_bench(cfg, cycles=args.cycles, seed=args.seed, controller=args.controller,
                     images=args.images, realtime=args.realtime, case=args.case)
-    if args.json == "-":
-        print(_table(res), file=sys.stderr)
-        print(json.dumps(res, indent=2))
-    else:
-        print(_table(res))
-        if args.json:
-            with open(args.json, "w", encoding="utf-8") as fh:
-                json.dump(res, fh, indent=2)
+    # with --json - the JSON alone goes to stdout, the table to stderr
+    print(_table(res), file=sys.stderr if args.json == "-" else sys.stdout)
+    if args.json:
+        write_json(res, args.json)
     return 0
 
 

@@ -21,7 +21,6 @@ predicted positions). Timings on a shared machine vary: the load average is prin
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -35,6 +34,7 @@ from rads_core.kinematics import SheathGeometry, input_jacobian, input_to_tip
 from rads_core.mpc import MpcResult, MpcState, QpData, TipMpc
 from rads_core.regions import ConvexRegion
 from rads_core.valve import ValveModel
+from server.bench._report import summary, write_json
 from server.cli._common import CliError, add_config_argument, guarded, load_config
 
 FloatArray = NDArray[np.float64]
@@ -169,11 +169,6 @@ def make_problems(
     return out
 
 
-def _pct(x: list[float]) -> tuple[float, float]:
-    arr = np.asarray(x) * 1e3
-    return float(np.percentile(arr, 50)), float(np.percentile(arr, 99))
-
-
 def run(cfg: RadsConfig, n: int, seed: int, *, cvxpy_solver: str | None = None,
         show_progress: bool = True) -> dict[str, Any]:
     """Run the benchmark; returns the figures (times in ms, agreement in micrometres)."""
@@ -223,11 +218,11 @@ def run(cfg: RadsConfig, n: int, seed: int, *, cvxpy_solver: str | None = None,
         p_k = x[:qp.n_p].reshape(-1, 2) / 1e3  # TipMpc's internal unit is mm
         d_cla_a.append(float(np.max(np.abs(jac @ (a_k - res.a)))))
         d_cla_p.append(float(np.max(np.abs(p_k - res.predicted))))
-    ours = _pct(t_ours)
-    ours_cpu = _pct(c_ours)
+    ours = summary(t_ours, scale=1e3, suffix="_ms")
+    ours_cpu = summary(c_ours, scale=1e3, suffix="_ms")
     rows = [
-        {"solver": "rads TipMpc (OSQP, built once, warm)", "p50_ms": ours[0], "p99_ms": ours[1],
-         "cpu_p50_ms": ours_cpu[0], "cpu_p99_ms": ours_cpu[1],
+        {"solver": "rads TipMpc (OSQP, built once, warm)", **ours,
+         "cpu_p50_ms": ours_cpu["p50_ms"], "cpu_p99_ms": ours_cpu["p99_ms"],
          "ratio_p50": 1.0, "agree_a_um": 0.0, "agree_pred_um": 0.0},
     ]
     for name, times, cpu, da, dp in (
@@ -236,11 +231,12 @@ def run(cfg: RadsConfig, n: int, seed: int, *, cvxpy_solver: str | None = None,
     ):
         if not times:
             continue
-        pc = _pct(times)
-        pcpu = _pct(cpu)
+        pc = summary(times, scale=1e3, suffix="_ms")
+        pcpu = summary(cpu, scale=1e3, suffix="_ms")
         rows.append({
-            "solver": name, "p50_ms": pc[0], "p99_ms": pc[1],
-            "cpu_p50_ms": pcpu[0], "cpu_p99_ms": pcpu[1], "ratio_p50": pc[0] / ours[0],
+            "solver": name, **pc,
+            "cpu_p50_ms": pcpu["p50_ms"], "cpu_p99_ms": pcpu["p99_ms"],
+            "ratio_p50": pc["p50_ms"] / ours["p50_ms"],
             "agree_a_um": float(np.max(da)) * 1e6, "agree_pred_um": float(np.max(dp)) * 1e6,
         })
     return {
@@ -294,13 +290,10 @@ def _main(args: argparse.Namespace) -> int:
         cfg = replace(cfg, mpc={"parametrisation": args.parametrisation})
     out = run(cfg, args.problems, args.seed, cvxpy_solver=args.cvxpy_solver,
               show_progress=not args.quiet)
-    if args.json == "-":
-        print(json.dumps(out, indent=2))
-        return 0
-    print(format_table(out))
+    if args.json != "-":  # with --json - only the JSON, on stdout
+        print(format_table(out))
     if args.json:
-        with open(args.json, "w", encoding="utf-8") as fh:
-            json.dump(out, fh, indent=2)
+        write_json(out, args.json)
     return 0
 
 

@@ -19,7 +19,6 @@ Timings on a shared machine vary: the load average is printed with the figures.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import signal
 import subprocess
@@ -35,6 +34,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from rads_core.config import RadsConfig
+from server.bench._report import summary, write_json
 from server.cli._common import CliError, add_config_argument, guarded, load_config
 from server.recording import CYCLE_FIELDS, Recording, SessionRecorder
 
@@ -62,9 +62,7 @@ def _fields(k: int, period: float) -> dict[str, Any]:
 
 
 def _pct(x: list[float]) -> dict[str, float]:
-    a = np.asarray(x, dtype=float) * 1e6
-    return {"p50_us": float(np.percentile(a, 50)), "p99_us": float(np.percentile(a, 99)),
-            "max_us": float(a.max())}
+    return summary(x, scale=1e6, suffix="_us", with_max=True)
 
 
 def _paced(cfg: RadsConfig, frames: list[NDArray[np.uint8]], seconds: float, rate: float,
@@ -208,11 +206,7 @@ def _main(args: argparse.Namespace) -> int:
               f"frames readable, lost the last "
               f"{k['loss_s']:.3f} s (flush interval {k['flush_interval_s']:g} s)")
     if args.json:
-        text = json.dumps(out, indent=2)
-        if args.json == "-":
-            print(text)
-        else:
-            Path(args.json).write_text(text)
+        write_json(out, args.json)
     return 0
 
 

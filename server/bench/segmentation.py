@@ -39,6 +39,7 @@ from tqdm import tqdm
 from rads_core.config import RadsConfig
 from rads_core.segmentation import segment_tip
 from rads_core.ultrasound import FrameTruth, UltrasoundRenderer
+from server.bench._report import percentile
 from server.cli._common import CliError, add_config_argument, guarded, load_config
 
 SWEEP = (50, 100, 200, 400, 800, 1600, 3200)
@@ -58,9 +59,7 @@ def _frames(
     return out
 
 
-def _pct(a: list[float] | np.ndarray, q: float) -> float:
-    arr = np.asarray(a, float)
-    return float(np.percentile(arr, q)) if arr.size else math.nan
+_pct = percentile  # nan for an empty sample
 
 
 def _mean(a: list[float] | np.ndarray) -> float:

@@ -22,7 +22,6 @@ Timings on a shared machine vary; the load average is printed with them.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from typing import Any
@@ -30,12 +29,12 @@ from typing import Any
 import numpy as np
 
 from rads_core.config import replace
+from server.bench._report import summary, write_json
 from server.cli._common import add_config_argument, guarded, load_config
 
 
 def _pct(values: list[float]) -> dict[str, float]:
-    a = np.asarray(values) * 1e3
-    return {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max())}
+    return summary(values, scale=1e3, suffix="_ms", with_max=True)
 
 
 def bench_drives(cfg: Any, cycles: int) -> dict[str, Any]:
@@ -186,8 +185,7 @@ def _main(args: argparse.Namespace) -> int:
               f"p50 {lp['actuate']['p50_ms']:.2f} ms p99 {lp['actuate']['p99_ms']:.2f} ms")
         print(f"  mean error vs true tip after 2 s: {lp['eps_true_mm']:.3f} mm; faults {lp['faults'] or 'none'}")
     if args.json:
-        with open(args.json, "w", encoding="utf-8") as fh:
-            json.dump(res, fh, indent=2)
+        write_json(res, args.json)
     return 0
 
 

@@ -19,7 +19,6 @@ load average is printed). Nothing here is asserted in tests.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from typing import Any
@@ -32,6 +31,7 @@ from rads_core.hysteresis import BacklashCompensator
 from rads_core.kinematics import SheathGeometry, input_from_tip, input_to_pulleys
 from rads_core.plant import stage_setpoint
 from rads_core.sim import SimWorld
+from server.bench._report import summary, write_json
 from server.cli._common import CliError, add_config_argument, guarded, load_config
 
 
@@ -46,8 +46,7 @@ class _Clock:
 
 
 def _pct(xs: list[float]) -> dict[str, float]:
-    a = np.asarray(xs) * 1e3
-    return {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99))}
+    return summary(xs, scale=1e3, suffix="_ms")
 
 
 def _target(t: float) -> np.ndarray:
@@ -150,7 +149,7 @@ def _main_ekf(args: argparse.Namespace) -> int:
         raise CliError(f"--cycles must be >= 60, got {args.cycles}")
     rows = bench_ekf(load_config(args.config), args.cycles, args.seed)
     if args.json:
-        print(json.dumps({"ekf": rows, "load": _load()}, indent=2))
+        write_json({"ekf": rows, "load": _load()}, "-")
         return 0
     print(f"{'param':<10} {'delay comp':<10} {'n':>2}  {'update p50/p99 [ms]':>20}  "
           f"{'estimate':>13}  {'predict':>13}  {'err [mm]':>8}  gated")
@@ -172,7 +171,7 @@ def _main_sim(args: argparse.Namespace) -> int:
         raise CliError(f"--cycles must be >= 10, got {args.cycles}")
     rows = bench_sim(load_config(args.config), args.cycles, args.seed)
     if args.json:
-        print(json.dumps({"sim": rows, "load": _load()}, indent=2))
+        write_json({"sim": rows, "load": _load()}, "-")
         return 0
     print(f"{'frames':<10} {'substeps':>8}  {'advance p50/p99 [ms]':>21}  {'latest p50/p99 [ms]':>20}")
     for r in rows:
