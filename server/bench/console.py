@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from server.bench._report import summary
 from server.cli._common import CliError, add_config_argument, guarded, load_config
 
 __all__ = ["register", "run_bench"]
@@ -119,11 +120,9 @@ def _phase(rec: _Recorder, a: int, b: int, period: float, lateness_p99: float) -
         "cycles": int(t.size),
         "seconds": float(t[-1] - t[0]),
         "rate_hz": float((t.size - 1) / (t[-1] - t[0])),
-        "period_jitter_ms": {"p50": float(np.percentile(dev, 50)), "p99": float(np.percentile(dev, 99)),
-                             "max": float(dev.max())},
+        "period_jitter_ms": summary(dev, with_max=True),
         "start_lateness_p99_ms": lateness_p99 * 1e3,
-        "cycle_compute_ms": {"p50": float(np.percentile(total, 50)), "p99": float(np.percentile(total, 99)),
-                             "max": float(total.max())},
+        "cycle_compute_ms": summary(total, with_max=True),
         "deadline_misses": int(ov[-1] - ov[0]),
     }
 
