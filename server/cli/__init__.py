@@ -8,10 +8,10 @@ sets ``func`` (``args -> int`` exit code) on its parser via ``set_defaults``.
 from __future__ import annotations
 
 import argparse
-import importlib
-import pkgutil
 import sys
 from collections.abc import Sequence
+
+from server.cli._common import register_modules
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -21,13 +21,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="RADS: ultrasound-guided MPC of a robotically actuated delivery sheath.",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for info in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):
-        if info.name.startswith("_"):
-            continue
-        module = importlib.import_module(f"{__name__}.{info.name}")
-        register = getattr(module, "register", None)
-        if register is not None:
-            register(sub)
+    register_modules(sys.modules[__name__], sub)
     return parser
 
 

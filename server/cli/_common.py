@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import importlib
+import pkgutil
 import sys
 from pathlib import Path
+from types import ModuleType
 
 from rads_core.config import ConfigError, RadsConfig, loads
 
@@ -19,6 +22,22 @@ def add_config_argument(parser: argparse.ArgumentParser) -> None:
         "--config", metavar="FILE", type=Path, default=None,
         help="TOML configuration file (SI units; see `rads config show`)",
     )
+
+
+def register_modules(package: ModuleType, subparsers: argparse._SubParsersAction) -> None:
+    """Call ``register(subparsers)`` of every module of ``package``, in name order.
+
+    Modules whose name starts with ``_`` and modules without ``register`` are skipped; this is
+    how ``rads`` finds its commands (:mod:`server.cli`) and ``rads bench`` its benchmarks
+    (:mod:`server.bench`).
+    """
+    for info in sorted(pkgutil.iter_modules(package.__path__), key=lambda m: m.name):
+        if info.name.startswith("_"):
+            continue
+        module = importlib.import_module(f"{package.__name__}.{info.name}")
+        register = getattr(module, "register", None)
+        if register is not None:
+            register(subparsers)
 
 
 def load_config(path: Path | None) -> RadsConfig:
