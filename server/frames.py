@@ -85,6 +85,13 @@ def _to_gray(img: NDArray[np.uint8]) -> NDArray[np.uint8]:
     return np.ascontiguousarray(img)
 
 
+def _due_index(t: float, t0: float, fps: float) -> int:
+    """Index of the newest frame exposed by time ``t`` [s] in a stream whose frame 0 is
+    exposed at ``t0`` [s], ``fps`` frames per second (a call at an exact frame time gets that
+    frame despite rounding)."""
+    return int(math.floor((t - t0) * fps + 1e-9))
+
+
 class _PacedSource:
     """Shared pacing logic; subclasses implement ``_count``, ``_read(index)``."""
 
@@ -124,7 +131,7 @@ class _PacedSource:
             self._t0 = now
         if not self.paced:
             return self._next_unpaced(now)
-        due = int(math.floor((now - self._t0) * self.fps + 1e-9))
+        due = _due_index(now, self._t0, self.fps)
         n = self._count()
         if n is not None and n > 0 and due >= n:
             if self.loop:
@@ -414,7 +421,7 @@ class SyntheticSource:
         now = self.clock()
         if self._t0 is None:
             self._t0 = now
-        k = int(math.floor((now - self.delay - self._t0) * self.fps + 1e-9))
+        k = _due_index(now - self.delay, self._t0, self.fps)
         if k < 0:
             return None
         if self._last is not None and self._last.index == k:
