@@ -24,19 +24,24 @@ def _serve(*args: str) -> subprocess.Popen:
     )
 
 
+def _banner(proc: subprocess.Popen, timeout: float = 90.0) -> str:
+    """stdout of ``rads serve`` up to its "Press Ctrl-C" line (or EOF / ``timeout`` s)."""
+    lines: list[str] = []
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        lines.append(line)
+        if "Press Ctrl-C" in line:
+            break
+    return "".join(lines)
+
+
 def test_serve_prints_urls_and_token_and_stops_on_ctrl_c():
     proc = _serve("--api-port", "0", "--console-port", "0", "--no-realtime")
-    lines: list[str] = []
     try:
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline:
-            line = proc.stdout.readline()
-            if not line:
-                break
-            lines.append(line)
-            if "Press Ctrl-C" in line:
-                break
-        text = "".join(lines)
+        text = _banner(proc)
         assert "access token (from RADS_TOKEN): " + TOKEN in text, text
         api = re.search(r"dashboard : (http://\S+)/", text).group(1)
         console = re.search(r"3D console: (http://\S+)", text).group(1)
@@ -84,16 +89,7 @@ def test_serve_publishes_openigtlink_when_enabled(tmp_path):
     proc = _serve("--api-port", "0", "--no-console", "--no-realtime", "--config", str(cfg))
     client = None
     try:
-        lines: list[str] = []
-        deadline = time.monotonic() + 90
-        while time.monotonic() < deadline:
-            line = proc.stdout.readline()
-            if not line:
-                break
-            lines.append(line)
-            if "Press Ctrl-C" in line:
-                break
-        text = "".join(lines)
+        text = _banner(proc)
         assert f"OpenIGTLink: 127.0.0.1:{igtl_port}" in text, text
         client = pyigtl.OpenIGTLinkClient(host="127.0.0.1", port=igtl_port, start_now=True)
         seen: dict[str, object] = {}
