@@ -8,6 +8,7 @@ sets ``func`` (``args -> int`` exit code) on its parser via ``set_defaults``.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 
@@ -27,6 +28,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``rads`` console script; returns the exit code."""
+    if not sys.stderr.isatty():
+        # progress bars only for a person at a terminal, not in logs or captured output
+        os.environ.setdefault("TQDM_DISABLE", "1")
     parser = build_parser()
     args = parser.parse_args(argv)
     func = getattr(args, "func", None)
