@@ -12,9 +12,16 @@ Compensation, eq. (50): ``dc = dpsi + f(dpsi)`` with
 absolute form (what :class:`BacklashCompensator` does) the motor is commanded to
 ``psi_cmd + alpha+`` while moving up and ``psi_cmd + alpha-`` while moving down, so
 ``psi_e = psi_cmd`` in contact; a reversal changes the offset by exactly
-``sign(dpsi) (alpha+ - alpha-)``, i.e. eq. (50). A direction change is only accepted
-when the commanded pulley speed exceeds a threshold (limits chatter, DESIGN.md
-section 2).
+``sign(dpsi) (alpha+ - alpha-)``, i.e. eq. (50).
+
+Direction detection (DESIGN.md section 2, "avoid chatter"): hysteresis in *position*.
+The direction switches once the command has moved more than ``reversal_deadband`` rad
+back from its last extreme (running max while up, running min while down), whatever its
+speed; a command dithering within the deadband never toggles the motor by the full play
+width, and a slow reversal is followed with a lag of at most the deadband. An optional
+velocity threshold (kept for backward compatibility, default 0) additionally requires
+the step's commanded speed to exceed it; a positive threshold lets slow reversals creep
+through the play, so it is off by default.
 
 Units: rad, s. Arrays broadcast over the pulley axis (normally 2: ``psi_x, psi_y``).
 """
@@ -55,21 +62,58 @@ def _vec(name: str, value: ArrayLike) -> FloatArray:
 
 
 class BacklashCompensator:
-    """Stateful backlash compensator of eq. (50), vectorised over the pulleys.
+    """Stateful backlash compensator of eq. (50) with a position-hysteresis direction detector.
+
+    Eq. (50): the motor increment is ``dc_k = dpsi_k + f(dpsi_k)`` with
+    ``f(dpsi_k) = sign(dpsi_k) (alpha+ - alpha-)`` on a change of pulley direction, else
+    0. In absolute form the motor is commanded to ``psi_cmd + alpha+`` while the accepted
+    direction is up and ``psi_cmd + alpha-`` while it is down, so the tendon-side angle
+    behind the play (:func:`backlash_play`) equals ``psi_cmd`` in contact.
+
+    Direction rule (per pulley; Schmitt trigger in *position*, DESIGN.md section 2):
+    while the accepted direction is up, the detector tracks the running maximum
+    ``psi_ext`` of the command since the last switch; it switches to down on the first
+    call where
+
+    - ``psi_ext - psi_cmd > reversal_deadband`` (the command has moved back more than the
+      deadband from its last extreme, at whatever speed), **and**
+    - ``-dpsi > velocity_threshold * dt`` (the step itself goes down faster than the
+      optional velocity threshold; with the default 0 this only says "the step goes
+      down"),
+
+    and symmetrically (running minimum) for down -> up. On a switch the extreme restarts
+    at the present command.
 
     Parameters
     ----------
     alpha_plus, alpha_minus : array_like, shape () or (n_pulleys,)
         Positive and negative contact positions [rad], ``alpha_minus <= alpha_plus``.
     velocity_threshold : float
-        Commanded pulley speed [rad/s] above which a direction change is accepted.
+        Optional gate [rad/s] >= 0: a switch also needs the commanded pulley speed of that
+        step, in the new direction, to exceed it. Kept for backward compatibility; 0 turns
+        it off. A positive value lets slow reversals creep through the play (the old side's
+        offset is kept until the command moves fast enough), and the late switch then jumps
+        the tip: prefer ``reversal_deadband`` for chatter protection.
+    reversal_deadband : float, optional
+        Position hysteresis [rad] >= 0 of the direction detector (default 0: every
+        reversal of the command switches, the exact inverse of the play). A command
+        dithering with a peak-to-peak span <= ``reversal_deadband`` never toggles the
+        direction (no chatter of the motor by the full play width); a genuine reversal
+        switches once the command is more than ``reversal_deadband`` back from its
+        extreme, so the tendon side behind the play lags the command by at most
+        ``reversal_deadband`` (then it is exact again). Choose a small fraction of the
+        play width ``alpha+ - alpha-``.
 
     Notes
     -----
     Before the first accepted motion the offset is the centre of the play,
-    ``(alpha+ + alpha-)/2`` (the direction is unknown); the first accepted motion then
-    moves to the matching contact (half the width). After that every reversal adds
-    ``sign(dpsi) (alpha+ - alpha-)`` as in eq. (50).
+    ``(alpha+ + alpha-)/2`` (the direction is unknown); the detector then tracks the
+    command's range and accepts the first direction once the command is more than
+    ``reversal_deadband`` away from the opposite end of that range (same speed gate); the
+    offset moves to the matching contact (half the width). After that every accepted
+    reversal adds ``sign(dpsi) (alpha+ - alpha-)`` as in eq. (50). With
+    ``reversal_deadband = 0`` the rule reduces to the plain speed threshold: a step with
+    ``|dpsi| > velocity_threshold * dt`` against the current direction switches it.
 
     Examples
     --------
@@ -78,9 +122,18 @@ class BacklashCompensator:
     [0.0, 0.01]
     >>> comp.apply([0.1, -0.1], 0.04).round(6).tolist()  # moving up / down: alpha+ / alpha-
     [0.12, -0.11]
+    >>> db = BacklashCompensator(0.02, -0.02, 0.0, reversal_deadband=0.004)
+    >>> [round(float(db.apply([c], 0.04)[0]), 6) for c in (0.0, 0.1, 0.097, 0.1, 0.095)]
+    [0.0, 0.12, 0.117, 0.12, 0.075]
     """
 
-    def __init__(self, alpha_plus: ArrayLike, alpha_minus: ArrayLike, velocity_threshold: float) -> None:
+    def __init__(
+        self,
+        alpha_plus: ArrayLike,
+        alpha_minus: ArrayLike,
+        velocity_threshold: float,
+        reversal_deadband: float = 0.0,
+    ) -> None:
         ap = _vec("alpha_plus", alpha_plus)
         am = _vec("alpha_minus", alpha_minus)
         ap, am = np.broadcast_arrays(ap, am)
@@ -93,18 +146,24 @@ class BacklashCompensator:
         thr = float(velocity_threshold)
         if not np.isfinite(thr) or thr < 0:
             raise ValueError(f"velocity_threshold: expected a finite value >= 0 rad/s, got {velocity_threshold!r}")
+        band = float(reversal_deadband)
+        if not np.isfinite(band) or band < 0:
+            raise ValueError(f"reversal_deadband: expected a finite value >= 0 rad, got {reversal_deadband!r}")
         self.alpha_plus: FloatArray = ap.copy()
         self.alpha_minus: FloatArray = am.copy()
         self.velocity_threshold = thr
+        self.reversal_deadband = band
         self._prev: FloatArray | None = None
         self._direction = np.zeros(ap.shape)
+        self._hi = np.zeros(ap.shape)  # running max of the command since the last switch
+        self._lo = np.zeros(ap.shape)  # running min of the command since the last switch
 
     @classmethod
     def from_config(cls, cfg: HysteresisConfig) -> BacklashCompensator:
         """Two-pulley compensator from ``[hysteresis]``; ``enabled = false`` gives a pass-through."""
         if not cfg.enabled:
-            return cls([0.0, 0.0], [0.0, 0.0], cfg.velocity_threshold)
-        return cls(cfg.alpha_plus, cfg.alpha_minus, cfg.velocity_threshold)
+            return cls([0.0, 0.0], [0.0, 0.0], cfg.velocity_threshold, cfg.reversal_deadband)
+        return cls(cfg.alpha_plus, cfg.alpha_minus, cfg.velocity_threshold, cfg.reversal_deadband)
 
     @property
     def width(self) -> FloatArray:
@@ -117,6 +176,15 @@ class BacklashCompensator:
         return self._direction.copy()
 
     @property
+    def extreme(self) -> FloatArray:
+        """Command extreme the reversal deadband is measured from [rad], shape (n_pulleys,).
+
+        The running maximum of the command since the last switch while moving up, the
+        running minimum while moving down; NaN while the direction is unknown.
+        """
+        return np.where(self._direction > 0, self._hi, np.where(self._direction < 0, self._lo, np.nan))
+
+    @property
     def offset(self) -> FloatArray:
         """Current compensation offset ``psi_out - psi_cmd`` [rad], shape (n_pulleys,)."""
         centre = 0.5 * (self.alpha_plus + self.alpha_minus)
@@ -126,6 +194,8 @@ class BacklashCompensator:
         """Forget the previous command and direction (e.g. after a re-home or an E-stop)."""
         self._prev = None
         self._direction = np.zeros(self.alpha_plus.shape)
+        self._hi = np.zeros(self.alpha_plus.shape)
+        self._lo = np.zeros(self.alpha_plus.shape)
 
     def apply(self, psi_cmd: ArrayLike, dt: float) -> FloatArray:
         """Compensated motor angles for the desired pulley angles, eq. (50).
@@ -133,15 +203,17 @@ class BacklashCompensator:
         Parameters
         ----------
         psi_cmd : array_like, shape (n_pulleys,)
-            Desired effective pulley angles this cycle [rad].
+            Desired effective (tendon-side) pulley angles this cycle [rad].
         dt : float
             Time since the previous call [s] (> 0), used for the velocity threshold.
 
         Returns
         -------
         ndarray, shape (n_pulleys,)
-            Motor angles to command [rad]: ``psi_cmd + alpha+`` while moving up,
-            ``psi_cmd + alpha-`` while moving down.
+            Motor angles to command [rad]: ``psi_cmd + alpha+`` while the accepted
+            direction is up, ``psi_cmd + alpha-`` while it is down (centre of the play
+            while unknown). The direction switches by the deadband rule of the class
+            docstring.
 
         Raises
         ------
@@ -155,10 +227,23 @@ class BacklashCompensator:
             raise ValueError(f"psi_cmd: values must be finite, got {cmd.tolist()}")
         if not dt > 0 or not np.isfinite(dt):
             raise ValueError(f"dt: expected a finite value > 0 s, got {dt!r}")
-        if self._prev is not None:
+        if self._prev is None:
+            self._hi = cmd.copy()
+            self._lo = cmd.copy()
+        else:
             dpsi = cmd - self._prev
-            moving = np.abs(dpsi) > self.velocity_threshold * dt
-            self._direction = np.where(moving, np.sign(dpsi), self._direction)
+            step = self.velocity_threshold * dt
+            hi = np.maximum(self._hi, cmd)
+            lo = np.minimum(self._lo, cmd)
+            d = self._direction
+            # d >= 0 may switch down (from up, or the first move), d <= 0 may switch up;
+            # the speed gates make the two exclusive (dpsi < -step <= 0 < step < dpsi)
+            down = (d >= 0) & (hi - cmd > self.reversal_deadband) & (-dpsi > step)
+            up = (d <= 0) & (cmd - lo > self.reversal_deadband) & (dpsi > step)
+            self._direction = np.where(down, -1.0, np.where(up, 1.0, d))
+            switched = down | up
+            self._hi = np.where(switched, cmd, hi)
+            self._lo = np.where(switched, cmd, lo)
         self._prev = cmd.copy()
         return cmd + self.offset
 
