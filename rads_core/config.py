@@ -362,7 +362,7 @@ class HysteresisConfig(_Section):
     alpha_plus: tuple[float, ...] = param((0.02, 0.02), -1.0, 1.0, length=2, doc="upper contact position per pulley [rad]")
     alpha_minus: tuple[float, ...] = param((-0.02, -0.02), -1.0, 1.0, length=2, doc="lower contact position per pulley [rad]")
     velocity_threshold: float = param(0.0, 0.0, 100.0, doc="optional extra gate: a direction switch also needs the commanded pulley speed of that step above this [rad/s]; 0 (default): off; > 0 lets slow reversals creep through the play and the late switch then jumps the tip (use reversal_deadband against chatter)")
-    reversal_deadband: float = param(0.0, 0.0, 1.0, doc="direction detector hysteresis in position [rad]: the direction switches once the command is more than this back from its last extreme, at any speed; dither within it never toggles (no chatter), reversals lag by at most this; a small fraction of the play width")
+    reversal_deadband: float = param(0.0005, 0.0, 1.0, doc="direction detector hysteresis in position [rad]: the direction switches once the command is more than this back from its last extreme, at any speed; dither of peak-to-peak span within it never toggles (no chatter); reversals lag by at most this (~1/80 of the 0.04 rad play, ~0.02 mm of tip)")
 
 
 @dataclass(frozen=True)

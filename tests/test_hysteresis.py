@@ -114,6 +114,174 @@ def test_play_operator_modes() -> None:
     np.testing.assert_allclose(pe, [0.0, 0.07, 0.17, 0.17, 0.13, 0.08, 0.08], atol=1e-15)
 
 
+# ------------------------------------------------- direction detector: reversal deadband
+
+bands = st.floats(1e-4, 0.02)
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    plays,
+    bands,
+    st.floats(-0.5, 0.5),
+    st.sampled_from([-1.0, 1.0]),
+    st.floats(0.0, 0.999),
+    st.lists(st.floats(-1.0, 1.0), min_size=1, max_size=200),
+    st.floats(1e-3, 0.1),
+)
+def test_noise_within_deadband_never_toggles(
+    play: tuple[float, float], band: float, level: float, approach: float,
+    fraction: float, unit_noise: list[float], dt: float,
+) -> None:
+    """Dither of peak-to-peak span below the deadband around a constant command: no chatter.
+
+    Whatever the dither's speed (``dt`` down to 1 ms): the direction set by the approach
+    stays, and so does the output offset (the motor never jumps by the play width).
+    """
+    ap, am = play
+    comp = BacklashCompensator(ap, am, 0.0, reversal_deadband=band)
+    comp.apply([level - approach * 0.1], dt)
+    comp.apply([level], dt)  # approach from below (+1) or above (-1)
+    assert comp.direction[0] == approach
+    half = 0.5 * fraction * band  # noise in [level - half, level + half]: span <= fraction * band
+    offsets = []
+    for u in unit_noise:
+        cmd = level + half * u
+        offsets.append(comp.apply([cmd], dt)[0] - cmd)
+        assert comp.direction[0] == approach
+    np.testing.assert_allclose(offsets, ap if approach > 0 else am, atol=1e-12)
+
+
+def test_same_dither_chatters_without_deadband() -> None:
+    """The contrast: with no deadband (and no speed gate) the dither toggles every step."""
+    comp = BacklashCompensator(0.02, -0.02, 0.0)
+    comp.apply([0.0], DT)
+    comp.apply([0.1], DT)
+    dirs = [comp.apply([0.1 + 0.0004 * (-1) ** k], DT) is not None and comp.direction[0] for k in range(20)]
+    assert dirs == [-1.0 if k % 2 else 1.0 for k in range(20)]
+    guarded = BacklashCompensator(0.02, -0.02, 0.0, reversal_deadband=0.001)
+    guarded.apply([0.0], DT)
+    guarded.apply([0.1], DT)
+    for k in range(20):
+        guarded.apply([0.1 + 0.0004 * (-1) ** k], DT)
+        assert guarded.direction[0] == 1.0
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    plays,
+    bands,
+    st.sampled_from([-1.0, 1.0]),
+    st.lists(st.floats(1e-7, 0.05), min_size=1, max_size=40),
+    st.lists(st.floats(1e-7, 0.05), min_size=1, max_size=400),
+    st.floats(1e-3, 0.1),
+)
+def test_reversal_switches_within_deadband_of_the_extreme(
+    play: tuple[float, float], band: float, sense: float,
+    out_steps: list[float], back_steps: list[float], dt: float,
+) -> None:
+    """A reversal at any speed (steps 1e-7..0.05 rad, i.e. down to 1e-6 rad/s) switches
+    on the first sample more than the deadband back from the extreme, never earlier."""
+    ap, am = play
+    comp = BacklashCompensator(ap, am, 0.0, reversal_deadband=band)
+    comp.apply([0.0], dt)
+    comp.apply([sense * 2 * band], dt)  # establish the direction ``sense``
+    assert comp.direction[0] == sense
+    cmd = sense * 2 * band
+    for s in out_steps:  # keep going the same way, at any speed
+        cmd += sense * s
+        comp.apply([cmd], dt)
+        assert comp.direction[0] == sense
+    extreme = cmd
+    assert comp.extreme[0] == pytest.approx(extreme, abs=0.0)
+    switched_at = None
+    for k, s in enumerate(back_steps):  # then come back, at any speed
+        cmd -= sense * s
+        comp.apply([cmd], dt)
+        beyond = abs(extreme - cmd) > band
+        if switched_at is None:
+            assert comp.direction[0] == (-sense if beyond else sense), (k, extreme - cmd, band)
+            if beyond:
+                switched_at = k
+                assert comp.extreme[0] == cmd  # the new extreme starts at the switch
+    if abs(extreme - cmd) > band:
+        assert switched_at is not None
+
+
+@settings(max_examples=120, deadline=None)
+@given(
+    plays,
+    bands,
+    st.floats(0.005, 0.6),
+    st.floats(0.005, 5.0),
+    st.floats(0.0, 2 * math.pi),
+    st.floats(0.0, 1.0),
+    st.floats(0.0, 1.0),
+    st.integers(0, 2**31 - 1),
+)
+def test_compensated_sine_sweep_tracks_within_deadband(
+    play: tuple[float, float], band: float, amplitude: float, freq: float, phase: float,
+    chirp: float, noise_fraction: float, seed: int,
+) -> None:
+    """Sine sweeps 0.005..5 Hz (optionally chirped up to 3x and with dither up to the
+    deadband) through comp + the play: |psi_e - psi_cmd| <= deadband at every sample,
+    and exactly 0 whenever the command is at a new extreme of the accepted direction."""
+    ap, am = play
+    t = np.arange(300) * DT
+    f_t = freq * (1.0 + 2.0 * chirp * t / t[-1])  # instantaneous frequency
+    cmd = amplitude * np.sin(phase + 2 * np.pi * np.cumsum(f_t) * DT)
+    cmd += np.random.default_rng(seed).uniform(-0.5, 0.5, t.size) * noise_fraction * band
+    comp = BacklashCompensator(ap, am, 0.0, reversal_deadband=band)
+    out = np.empty_like(cmd)
+    at_extreme = np.zeros(cmd.shape, dtype=bool)
+    for k, c in enumerate(cmd):
+        out[k] = comp.apply([c], DT)[0]
+        at_extreme[k] = comp.direction[0] != 0 and comp.extreme[0] == c
+    psi_e = backlash_play(out, ap, am)
+    assert np.max(np.abs(psi_e - cmd)) <= band + 1e-12
+    # exact (no lag at all) whenever the command is at a new extreme of the accepted
+    # direction, including the sample of each accepted reversal
+    np.testing.assert_allclose(psi_e[at_extreme], cmd[at_extreme], atol=1e-12)
+    if amplitude > 4 * band:  # a real sweep: the detector has locked on to a direction
+        assert at_extreme.any()
+
+
+def test_velocity_gate_combined_with_deadband() -> None:
+    """Both rules together: a switch needs the deadband passed AND a fast enough step."""
+    comp = BacklashCompensator(0.02, -0.02, 0.05, reversal_deadband=0.003)  # gate: 0.002 rad/step
+    comp.apply([0.0], DT)
+    comp.apply([0.1], DT)
+    comp.apply([0.0985], DT)  # fast, but only 1.5 mrad back: no switch
+    assert comp.direction[0] == 1.0
+    for c in (0.0975, 0.0965, 0.0955):  # past the deadband, but slow (1 mrad/step): no switch
+        comp.apply([c], DT)
+        assert comp.direction[0] == 1.0
+    out = comp.apply([0.0930], DT)  # fast (2.5 mrad/step) and past the deadband: switch
+    assert comp.direction[0] == -1.0
+    assert out[0] == pytest.approx(0.0930 - 0.02)
+
+
+def test_deadband_config_and_validation() -> None:
+    cfg = HysteresisConfig()
+    comp = BacklashCompensator.from_config(cfg)
+    assert comp.reversal_deadband == cfg.reversal_deadband
+    assert comp.velocity_threshold == cfg.velocity_threshold == 0.0
+    assert 0.0 < cfg.reversal_deadband <= 0.1 * min(a - b for a, b in zip(cfg.alpha_plus, cfg.alpha_minus, strict=True))
+    comp = BacklashCompensator.from_config(HysteresisConfig(reversal_deadband=0.01))
+    assert comp.reversal_deadband == 0.01
+    np.testing.assert_array_equal(comp.extreme, [np.nan, np.nan])
+    comp.apply([0.0, 0.0], DT)
+    comp.apply([0.005, -0.02], DT)  # x within the deadband of the start: still unknown
+    np.testing.assert_array_equal(comp.direction, [0.0, -1.0])
+    np.testing.assert_allclose(comp.apply([0.011, -0.02], DT), [0.031, -0.04])  # x 11 mrad up
+    comp.reset()
+    np.testing.assert_array_equal(comp.direction, [0.0, 0.0])
+    with pytest.raises(ValueError, match="reversal_deadband: expected a finite value >= 0 rad, got -0.001"):
+        BacklashCompensator(0.02, -0.02, 0.0, reversal_deadband=-0.001)
+    with pytest.raises(ValueError, match="reversal_deadband"):
+        HysteresisConfig(reversal_deadband=-1.0)
+
+
 # ---------------------------------------------------------------- identification
 
 
