@@ -783,6 +783,9 @@ class FaultHarness:
         self.actuators: FaultyActuators | None = None
         self.recorder: Any = None
         self._result: RunResult | None = None
+        self._regions_key: Any = None
+        self._regions_cache: list[tuple[str, Any]] = []
+        self._regions_ref: Any = None
 
     # ------------------------------------------------------------------ building
 
@@ -903,7 +906,8 @@ class FaultHarness:
             drive = world.fake_drives[int(f.params.get("drive", 0))]
             delay = None
             if k == "slow_reply":  # slower than the driver's reply timeout
-                timeout = float(getattr(self.actuators.inner.drives[0], "timeout", 0.05))
+                inner = self.backend.actuators
+                timeout = float(getattr(inner.drives[0], "timeout", 0.05))
                 delay = float(f.params.get("factor", 1.6)) * timeout
             drive.misbehave(_MISBEHAVE[k], delay=delay)
         elif k == "drive_fault":
@@ -1275,8 +1279,8 @@ class FaultHarness:
         self._jumps: list[dict[str, Any]] = []
         self._cycles_seen: list[int] = []
         self._events_seen: set[str] = set()
-        self._regions_key: Any = None
-        self._regions_cache: list[tuple[str, Any]] = []
+        self._regions_key = None
+        self._regions_cache = []
         self._worst_where = ""
         self._worst_box_where = ""
         self._t_start: float | None = None

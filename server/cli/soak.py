@@ -180,9 +180,11 @@ def _run(args: argparse.Namespace) -> int:
     exc_events: set[str] = set()
     rss: list[float] = []
     traced: list[float] = []
-    tracer = None
+    tracer: Any = None
     if args.tracemalloc:
-        import tracemalloc as tracer  # noqa: PLC0415
+        import tracemalloc
+
+        tracer = tracemalloc
 
     bar = tqdm(total=n, desc="soak", unit="cycle", file=sys.stderr, unit_scale=True,
                leave=False, disable=None, mininterval=1.0)
