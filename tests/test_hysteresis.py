@@ -66,7 +66,9 @@ def test_compensation_cancels_the_play_exactly(play: tuple[float, float], moves:
     psi_e = backlash_play(out, ap, am)
     np.testing.assert_allclose(psi_e, cmd, atol=1e-12)
     uncompensated = backlash_play(cmd, ap, am)
-    if ap - am > 1e-3 and len(moves) > 3 and len({s for _, s in moves}) == 2:
+    # without compensation the play shows once the sweep is wide compared with it (a
+    # narrow sweep of a few tiny steps can stay inside the play: hypothesis found one)
+    if ap - am > 1e-3 and len(moves) > 3 and len({s for _, s in moves}) == 2 and np.ptp(cmd) > 2 * (ap - am):
         assert np.abs(uncompensated - cmd).max() > 0.25 * (ap - am)
 
 
