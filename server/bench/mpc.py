@@ -289,7 +289,7 @@ def _main(args: argparse.Namespace) -> int:
     if args.parametrisation:
         cfg = replace(cfg, mpc={"parametrisation": args.parametrisation})
     out = run(cfg, args.problems, args.seed, cvxpy_solver=args.cvxpy_solver,
-              show_progress=not args.quiet)
+              show_progress=not args.quiet and sys.stderr.isatty())
     if args.json != "-":  # with --json - only the JSON, on stdout
         print(format_table(out))
     if args.json:

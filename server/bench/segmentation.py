@@ -174,7 +174,7 @@ def _bench(args: argparse.Namespace) -> int:
     if args.frames < 10:
         raise CliError(f"--frames: expected >= 10, got {args.frames}")
     cv2.setNumThreads(1)
-    progress = not args.no_progress
+    progress = not args.no_progress and sys.stderr.isatty()
     us, seg0 = cfg.ultrasound, cfg.segmentation
     mm = us.pixel_spacing * 1e3
     radius = cfg.geometry.sheath_radius
