@@ -804,8 +804,14 @@ class ControlService:
         if meas is not None and j_step is not None and np.all(np.isfinite(meas)):
             est = self.ekf.update(meas, exposure_step=max(j_step, 0))
             gated = est.reason == "gated"
-            if gated and sup.mode is Mode.HOLD and sup.hold_reason == "divergence":
+            streak = getattr(self, "_hold_gated", 0) + 1 if gated and sup.mode is Mode.HOLD else 0
+            self._hold_gated = streak
+            if gated and sup.mode is Mode.HOLD and (
+                    sup.hold_reason == "divergence" or streak >= cfg.supervisor.divergence_frames):
+                # in any hold the motors are still: a tip found but gated divergence_frames
+                # times in a row is the estimator's error, else the hold never recovers ([S])
                 self._reanchor(meas)
+                self._hold_gated = 0
                 gated = False
         est = self.ekf.estimate()
         self._est_hist.append((est.step, est.p.copy()))
@@ -902,6 +908,10 @@ class ControlService:
                     self._a_prev = a_eff.copy()
         else:
             self._a_prev = np.zeros(2)
+            if sup.mode is Mode.HOLD and self.actuators.enabled:
+                # the powered drives hold their setpoint: watch them (not answering, following
+                # error) as in tracking (issue 7, [S])
+                self._check_following_error()
             if sup.mode in (Mode.ESTOP, Mode.FAULT) and self._k % 10 == 0:
                 # repeat the disable: a drive whose link was down at the fault could not be
                 # told MO=0 then; tell it once the link is back (issue 7, [S])
