@@ -424,7 +424,7 @@ class SupervisorConfig(_Section):
     recover_frames: int = param(3, 1, 1000, doc="good frames to resume tracking after a lost-tip hold")
     stay_held: bool = param(False, doc="stay in hold after a lost tip until the operator resumes")
     frame_timeout: float = param(0.5, 0.01, 10.0, doc="no new frame for this long -> hold [s]")
-    overruns_hold: int = param(3, 1, 1000, doc="consecutive loop overruns before hold")
+    overruns_hold: int = param(4, 1, 1000, doc="hold on this many consecutive loop overruns (default: more than 3)")
     position_error_tolerance: float = param(0.05, 1e-4, 10.0, doc="pulley following error (measured vs last setpoint) -> fault [rad]")
     stage_error_tolerance: float = param(0.002, 1e-5, 0.1, doc="linear stage following error -> fault [m]")
     qp_failures_hold: int = param(3, 1, 1000, doc="consecutive QP failures before hold")
