@@ -412,6 +412,7 @@ class LoopConfig(_Section):
     pid_ki: float = param(5.0, 0.0, 1000.0, doc="PID baseline integral gain [1/s^2]")
     pid_kd: float = param(0.0, 0.0, 10.0, doc="PID baseline derivative gain [1]")
     region_margin: float = param(1.5e-4, 0.0, 0.005, doc="safety margin kept from forbidden regions: the loop inflates them by it for the MPC and the last-line clamp [m]")
+    box_margin: float = param(1.5e-4, 0.0, 0.005, doc="safety margin kept inside the tip position box: the MPC and the last-line clamp use position_max minus it [m]")
     stats_window: int = param(1000, 10, 100000, doc="cycles kept for the loop timing statistics")
 
 

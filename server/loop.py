@@ -861,13 +861,16 @@ class ControlService:
         q_cmd: NDArray[np.float64] | None = None
         a_applied = np.zeros(2)
         if sup.mode is Mode.TRACKING:
-            limits = (s.position_max, s.speed_max)
+            # the planned/commanded tip keeps box_margin inside the box: the true tip differs
+            # from the model by the estimation error (as regions keep region_margin)
+            box = max(s.position_max - self.cfg.loop.box_margin, 0.5 * s.position_max)
+            limits = (box, s.speed_max)
             if getattr(self.controller, "_limits", None) != limits:
                 self.controller.set_limits(*limits)
                 self.controller._limits = limits  # type: ignore[attr-defined]
             out = self.controller.compute(ControlInput(
                 t=t, p=est.p, u=est.u, a_prev=self._a_prev, reference=preview,
-                regions=self._regions(), position_max=s.position_max, speed_max=s.speed_max,
+                regions=self._regions(), position_max=box, speed_max=s.speed_max,
                 measured=meas, measured_reference=meas_ref,
             ))
             timer.mark("mpc")
@@ -884,7 +887,7 @@ class ControlService:
                     a = np.zeros(2)
                 a_eff_req = a if getattr(self.controller, "effective", False) else gain @ a
                 res = self.clamp.apply(est.u + a_eff_req, est.u, est.bias,
-                                       self._clamp_regions, s.position_max, s.speed_max)
+                                       self._clamp_regions, box, s.speed_max)
                 clamped = res.clamped
                 a_eff = res.u - est.u
                 a_applied = gain_inv @ a_eff
