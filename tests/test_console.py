@@ -64,7 +64,12 @@ def test_prism_mesh_is_closed_and_indexed(n, r, z, h):
             e = tuple(sorted((int(f[i]), int(f[(i + 1) % 3]))))
             edges[e] = edges.get(e, 0) + 1
     assert set(edges.values()) == {2}
-    np.testing.assert_allclose(sorted(set(np.round(verts[:, 2], 4))), sorted({round(z - h, 4), round(z + h, 4)}))
+    # every vertex lies on one of the two caps z - h, z + h, and both caps are there (compared
+    # with a tolerance: the mesh is float32, so rounding both sides to 4 digits could disagree)
+    zs = np.asarray(verts[:, 2], dtype=float)
+    bottom = np.isclose(zs, z - h, atol=1e-4)
+    top = np.isclose(zs, z + h, atol=1e-4)
+    assert np.all(bottom | top) and bottom.sum() == n and top.sum() == n
 
 
 @given(ox=st.floats(-50, 50), oy=st.floats(-50, 50), oz=st.floats(30, 200),
