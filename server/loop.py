@@ -421,6 +421,8 @@ class ControlService:
         self._est_hist: collections.deque[tuple[int, NDArray[np.float64]]] = collections.deque(
             maxlen=max(cfg.ekf.history_frames, 8) + 4)
         self._miss_streak = 0
+        self._hold_gated = 0  # consecutive gated measurements while held
+        self._controller_limits: tuple[float, float] | None = None  # last set_limits values
         self._events: collections.deque[str] = collections.deque(maxlen=50)
         self._listener_errors = 0
         self._rng = np.random.default_rng(cfg.segmentation.seed)
@@ -801,13 +803,13 @@ class ControlService:
 
         # --- EKF update
         gated: bool | None = None
-        if meas is not None and j_step is not None and np.all(np.isfinite(meas)):
+        if meas is not None and j_step is not None:  # meas is finite (NaN -> None above)
             est = self.ekf.update(meas, exposure_step=max(j_step, 0))
             gated = est.reason == "gated"
-            streak = getattr(self, "_hold_gated", 0) + 1 if gated and sup.mode is Mode.HOLD else 0
-            self._hold_gated = streak
+            self._hold_gated = self._hold_gated + 1 if gated and sup.mode is Mode.HOLD else 0
             if gated and sup.mode is Mode.HOLD and (
-                    sup.hold_reason == "divergence" or streak >= cfg.supervisor.divergence_frames):
+                    sup.hold_reason == "divergence"
+                    or self._hold_gated >= cfg.supervisor.divergence_frames):
                 # in any hold the motors are still: a tip found but gated divergence_frames
                 # times in a row is the estimator's error, else the hold never recovers ([S])
                 self._reanchor(meas)
@@ -819,7 +821,7 @@ class ControlService:
 
         # --- watchdogs on the measurements
         arrival = self._last_frame_arrival
-        since = arrival if arrival is not None else None
+        since = arrival
         if sup.mode is Mode.TRACKING:
             since = max(arrival, self._tracking_since) if arrival is not None else self._tracking_since
         frame_age = None if since is None else t - since
@@ -865,9 +867,9 @@ class ControlService:
             # from the model by the estimation error (as regions keep region_margin)
             box = max(s.position_max - self.cfg.loop.box_margin, 0.5 * s.position_max)
             limits = (box, s.speed_max)
-            if getattr(self.controller, "_limits", None) != limits:
+            if self._controller_limits != limits:
                 self.controller.set_limits(*limits)
-                self.controller._limits = limits  # type: ignore[attr-defined]
+                self._controller_limits = limits
             out = self.controller.compute(ControlInput(
                 t=t, p=est.p, u=est.u, a_prev=self._a_prev, reference=preview,
                 regions=self._regions(), position_max=box, speed_max=s.speed_max,
